@@ -162,7 +162,7 @@ def test_two_bodies_from_one_side_is_an_error(cyl):
 def seated(case, bone, envelope):
     d = -case.lateral
     solid, sh = approach.solid_scaffold(envelope.levelset, bone, d)
-    support = flanges.support_surface(bone, solid, thickness=1.5)
+    support = flanges.support_surface(bone, solid)
     return solid, sh, support
 
 

@@ -28,7 +28,11 @@ def warm(recipe):
     return wf
 
 
-GEOMETRY_TAIL = {"solids", "solid_meshes", "insertion"}
+GEOMETRY_TAIL = {"solid_a", "solids", "solid_meshes", "insertion"}
+
+
+def _all_flanges(wf) -> set[str]:
+    return {f"flange_{i}" for i in range(len(wf.recipe.flange))}
 
 
 def _rerun(warm, **update):
@@ -46,21 +50,56 @@ def test_unchanged_recipe_runs_nothing(warm):
 def test_flange_edit_reruns_flange_and_after(warm):
     f0 = warm.recipe.flange[0]
     flanges = [f0.model_copy(update={"width": 6.0}), *warm.recipe.flange[1:]]
-    assert _rerun(warm, flange=flanges) == {"flanges"} | GEOMETRY_TAIL
+    assert _rerun(warm, flange=flanges) == {"flange_0"} | GEOMETRY_TAIL
 
 
 def test_approach_edit_reruns_shadow_and_after(warm):
     ap = warm.recipe.approach[0].model_copy(update={"angle_deg": 10.0})
     ran = _rerun(warm, approach=[ap])
-    assert ran == {"shadow_a", "bodies", "support", "flanges"} | GEOMETRY_TAIL
+    assert ran == {"shadow_a", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
 
 
 def test_guide_curve_edit_reruns_fill_and_after(warm):
     curve = [(x + 0.5, y, z) for x, y, z in warm.recipe.guided.curves[0]]
     guided = warm.recipe.guided.model_copy(update={"curves": (tuple(curve),)})
     ran = _rerun(warm, guided=guided)
-    assert ran == {"sections", "envelope", "bodies", "support", "flanges"} | GEOMETRY_TAIL
+    assert ran == {"sections", "envelope", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
     assert "bone" not in ran and "shadow_a" not in ran
+
+
+def _moved(f, dz: float):
+    return f.model_copy(update={"line": tuple((x, y, z + dz) for x, y, z in f.line)})
+
+
+@pytest.mark.parametrize(
+    "edit",
+    ["width", "move up", "move down", "screws"],
+)
+def test_flange_edit_patches_to_exactly_the_cold_result(edit):
+    """Two bodies: a flange edit re-runs only its own body, and the patched solids are
+    byte-identical to the edited recipe run from scratch (also when the box changes)."""
+    r = phantom_recipe(two_bodies=True, voxel=VOXEL, porous=False)
+    wf = Workflow(r)
+    wf.get("solids")
+    f0 = r.flange[0]
+    new = {
+        "width": f0.model_copy(update={"width": 6.0}),
+        "move up": _moved(f0, 3.0),
+        "move down": _moved(f0, -4.0),
+        "screws": f0.model_copy(update={"screw_holes": 3, "screw_diameter": 2.0}),
+    }[edit]
+    r2 = r.model_copy(update={"flange": [new, *r.flange[1:]]})
+    wf2 = wf.edit(r2)
+    patched = wf2.get("solids")
+    other = "b" if f0.body == "a" else "a"
+    assert set(wf2.graph.ran) == {"flange_0", f"solid_{f0.body}", "solids"}
+    assert f"solid_{other}" not in wf2.graph.ran
+    assert wf2.get(f"solid_{f0.body}").patched is not None  # it really took the patch path
+    cold = Workflow(r2).get("solids")
+    for name in cold.solids:
+        a, b = patched.solids[name], cold.solids[name]
+        assert a.shape == b.shape and a.offset.tolist() == b.offset.tolist(), name
+        assert a.values.tobytes() == b.values.tobytes(), name
 
 
 def test_convexity_edit_keeps_sections(warm):

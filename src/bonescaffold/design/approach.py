@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy import ndimage
 
 from ..errors import ParameterError
 from ..kernel import composite
+from ..kernel.components import drop_small_components
 from ..kernel.levelset import LevelSet, resize
 from ..kernel.sweep import sweep
 from .frame import Frame, approach_direction
@@ -74,18 +74,7 @@ def shadow(bone: LevelSet, direction: np.ndarray, box: LevelSet) -> LevelSet:
 
 def keep_large_components(ls: LevelSet, min_volume_mm3: float) -> tuple[LevelSet, int]:
     """Drop inside components smaller than ``min_volume_mm3``; returns (result, n dropped)."""
-    inside = ls.values < 0
-    labels, n = ndimage.label(inside)
-    if n <= 1:
-        return ls, 0
-    counts = np.bincount(labels.ravel())[1:] * ls.voxel**3
-    small = np.flatnonzero(counts < min_volume_mm3) + 1
-    if len(small) == 0:
-        return ls, 0
-    out = ls.copy()
-    drop = np.isin(labels, small)
-    out.values[drop] = np.float32(ls.band)
-    return out, len(small)
+    return drop_small_components(ls, min_volume_mm3)
 
 
 def solid_scaffold(

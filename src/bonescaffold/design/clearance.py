@@ -3,7 +3,7 @@
 Negative shrinks (the paper used −0.1 mm), positive dilates. The solid comes out of lofts,
 sweeps and Booleans, whose fields are distances only up to a factor near seams and between
 loft planes, so the offset always rebuilds a true signed distance first
-(:func:`bonescaffold.kernel.filter.offset`): a 0.1 mm clearance is 0.1 mm everywhere.
+(:func:`bonescaffold.kernel.filter.rebuild`): a 0.1 mm clearance is 0.1 mm everywhere.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ParameterError
-from ..kernel.filter import offset, rebuild
+from ..kernel.filter import rebuild
 from ..kernel.levelset import LevelSet
 
 DEFAULT_CLEARANCE_MM = -0.1
@@ -24,6 +24,7 @@ def apply_clearance(solid: LevelSet, clearance_mm: float = DEFAULT_CLEARANCE_MM)
         raise ParameterError(f"clearance must be within ±2 mm, got {clearance_mm!r}")
     if c == 0:
         return solid
+    # one rebuild wide enough that the shifted field is still exact within solid.band
     exact = rebuild(solid, band=solid.band + abs(c))
-    moved = offset(exact, c)  # exact within solid.band of the new surface
-    return moved.with_values(moved.values, band=solid.band)
+    # (the rebuild grew the box by |c|, room enough for a dilation too)
+    return exact.with_values(exact.values - np.float32(c), band=solid.band)

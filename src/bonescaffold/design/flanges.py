@@ -3,8 +3,7 @@
 Per flange the user places a line segment loosely near the surface. The module
 
 1. projects it onto the support surface (bone ∪ solid scaffold) along the surface normal
-   (closest-point projection: the nearest inside voxel by a distance transform, then Newton
-   steps ``p ← p − f ∇f`` on the level set);
+   (closest-point projection onto the zero crossings of the lattice edges, coarse to fine);
 2. builds a plate of ``thickness`` lying on that surface (``0 ≤ f_support ≤ thickness``) within
    ``width(s)/2`` of the projected line, ``width(s) = width · B(s)`` from a cubic Bézier profile;
 3. drills ``screw_holes`` holes of ``screw_diameter`` along the local surface normal;
@@ -13,8 +12,10 @@ Per flange the user places a line segment loosely near the surface. The module
    — the paper's flange split plane with its travel, rotations and scale) that the porous step
    keeps solid.
 
-Because the support's level set must be exact up to ``thickness`` above the surface, callers
-pass a support rebuilt with a band ≥ thickness + 2 voxels (:func:`support_surface`).
+Everything is computed in the flange's own box (its footprint plus the thickness and band),
+so a flange costs the same on a femur as on a finger bone and an edit does not touch the rest
+of the scaffold. The support only needs the right sign: the height above it is measured as the
+distance to its nearest surface point, exactly where the plate needs it.
 """
 
 from __future__ import annotations
@@ -24,15 +25,18 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from ..errors import ParameterError
 from ..kernel import composite, fields
-from ..kernel.filter import rebuild
-from ..kernel.levelset import LevelSet, resize
+from ..kernel.levelset import LevelSet, index_box, resize
+from ..kernel.volume_to_mesh import surface_points
 from .frame import rotate
 
 #: how far (mm) a loosely placed line may lie from the surface
 MAX_PLACEMENT_DISTANCE = 25.0
+#: spacing (mm) of the coarse search grid when projecting a line
+COARSE_MM = 1.0
 
 
 class FlangeParams(BaseModel):
@@ -94,14 +98,43 @@ class Flange:
     holes: np.ndarray  # (k, 2, 3) screw-hole axes (from below the surface to above the plate)
 
 
-def support_surface(bone: LevelSet, solid: LevelSet, thickness: float) -> LevelSet:
-    """bone ∪ solid, rebuilt to an exact distance up to ``thickness`` + 2 voxels outside."""
-    u = composite.union(bone, solid)
-    u = composite.crop_to_inside(u, margin_voxels=2)
-    return rebuild(u, band=max(u.band, thickness + 2 * u.voxel))
+@dataclass(frozen=True)
+class Support:
+    """The surface flanges lie on: bone ∪ scaffold bodies, evaluated lazily where asked.
+
+    Only its sign and zero level are used (the plate's height above it is measured exactly
+    where needed, :func:`_plate_layer`), so the union is never formed on the whole bone box:
+    a flange reads the small boxes it works in.
+    """
+
+    parts: tuple[LevelSet, ...]
+
+    @property
+    def voxel(self) -> float:
+        return self.parts[0].voxel
+
+    @property
+    def band(self) -> float:
+        return min(p.band for p in self.parts)
+
+    def sample(self, points: np.ndarray) -> np.ndarray:
+        """min over the parts of their trilinear samples at world points (n, 3), mm."""
+        out = self.parts[0].sample(points)
+        for p in self.parts[1:]:
+            np.minimum(out, p.sample(points), out=out)
+        return np.minimum(out, self.band)
+
+    def box(self, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
+        """The union on one index box (background +band where no part reaches)."""
+        return composite.union_all([resize(p, offset, shape) for p in self.parts])
 
 
-def _normals(ls: LevelSet, pts: np.ndarray) -> np.ndarray:
+def support_surface(bone: LevelSet, *solids: LevelSet) -> Support:
+    """bone ∪ solids: the support of the flanges (see :class:`Support`)."""
+    return Support((bone, *solids))
+
+
+def _normals(ls: LevelSet | Support, pts: np.ndarray) -> np.ndarray:
     h = ls.voxel
     g = np.stack(
         [(ls.sample(pts + h * e) - ls.sample(pts - h * e)) / (2 * h) for e in np.eye(3)], axis=1
@@ -110,39 +143,80 @@ def _normals(ls: LevelSet, pts: np.ndarray) -> np.ndarray:
     return g / np.maximum(n, 1e-12)
 
 
-def project_line(support: LevelSet, line, n_samples: int | None = None) -> np.ndarray:
-    """Project a line segment onto the zero level of ``support`` (closest points, mm)."""
+def _coarse_grid(support: Support, lo_mm: np.ndarray, hi_mm: np.ndarray) -> LevelSet:
+    """``support`` resampled (trilinear) on a lattice of about COARSE_MM over [lo, hi]."""
+    k = max(1, int(round(COARSE_MM / support.voxel)))
+    hc = k * support.voxel
+    lo = np.floor(lo_mm / hc).astype(np.int64)
+    hi = np.ceil(hi_mm / hc).astype(np.int64)
+    axes = [np.arange(lo[a], hi[a] + 1) * hc for a in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    vals = support.sample(pts).reshape(tuple(len(x) for x in axes))
+    return LevelSet(vals, lo, hc, support.band)
+
+
+def _nearest_surface_points(ls: LevelSet, pts: np.ndarray, what: str) -> tuple:
+    sites = surface_points(ls)
+    if len(sites) == 0:
+        raise ParameterError(
+            f"{what} misses the bone: no bone or scaffold within {MAX_PLACEMENT_DISTANCE:.0f} mm"
+        )
+    dist, idx = cKDTree(sites).query(pts)
+    return sites[idx], dist
+
+
+def project_line(support: Support, line, n_samples: int | None = None) -> np.ndarray:
+    """Project a line segment onto the zero level of ``support`` (closest points, mm).
+
+    Closest points are found coarse to fine: the nearest zero crossing of a ~1 mm resampling
+    of the search box (the line ± MAX_PLACEMENT_DISTANCE), then the nearest zero crossing of
+    the full-resolution field in a box around those (within about half a voxel of the exact
+    foot point, and on the surface).
+    """
     a, b = (np.asarray(p, dtype=np.float64) for p in line)
     h = support.voxel
     n = n_samples or max(8, int(np.ceil(np.linalg.norm(b - a) / h)) + 1)
     pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-    # Far points: jump to the nearest inside sample of a local box (distance transform).
-    lo = np.floor((np.minimum(a, b) - MAX_PLACEMENT_DISTANCE) / h).astype(np.int64)
-    hi = np.ceil((np.maximum(a, b) + MAX_PLACEMENT_DISTANCE) / h).astype(np.int64) + 1
-    local = resize(support, lo, tuple(int(x) for x in hi - lo))
-    inside = local.values < 0
-    if not inside.any():
-        raise ParameterError(
-            f"flange line {a.round(2).tolist()}–{b.round(2).tolist()} misses the bone: no bone or "
-            f"scaffold within {MAX_PLACEMENT_DISTANCE:.0f} mm"
-        )
-    dist, idx = ndimage.distance_transform_edt(~inside, return_indices=True)
-    ijk = np.clip(np.round(pts / h).astype(np.int64) - lo, 0, np.asarray(local.shape) - 1)
-    far = dist[tuple(ijk.T)] * h
+    what = f"flange line {a.round(2).tolist()}–{b.round(2).tolist()}"
+    lo, hi = np.minimum(a, b) - MAX_PLACEMENT_DISTANCE, np.maximum(a, b) + MAX_PLACEMENT_DISTANCE
+    coarse = _coarse_grid(support, lo, hi)
+    feet, far = _nearest_surface_points(coarse, pts, what)
     if np.any(far > MAX_PLACEMENT_DISTANCE):
         k = int(np.argmax(far))
         raise ParameterError(
             f"flange line point {pts[k].round(2).tolist()} is {far[k]:.1f} mm from the surface; "
             f"place it within {MAX_PLACEMENT_DISTANCE:.0f} mm"
         )
-    near = np.stack([idx[a_][tuple(ijk.T)] for a_ in range(3)], axis=1)
-    start = (near + lo) * h
-    use = far > support.band - 2 * h
-    pts = np.where(use[:, None], start, pts)
-    for _ in range(6):  # Newton on the exact distance: p ← p − f ∇f
-        f = support.sample(pts)
-        pts = pts - f[:, None] * _normals(support, pts)
-    return pts
+    pad = 2.0 * coarse.voxel + 1.0
+    off, shape = index_box(feet.min(axis=0), feet.max(axis=0), h, pad_mm=pad)
+    fine, _ = _nearest_surface_points(support.box(off, shape), pts, what)
+    return fine
+
+
+def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> np.ndarray:
+    """Field of the layer ``0 ≤ d ≤ t`` above the support (d: distance to its surface, mm).
+
+    ``max(−f, d − t)``: the lower face is the support's own zero level, the upper face uses
+    the distance to the nearest of ``sites`` (the support's zero crossings of the lattice edges
+    up to t + band around the box, which lie within about a voxel of each other, so at height
+    t the error is below h²/(2t)). Only samples inside the footprint ``tube`` (+ band) are
+    measured; elsewhere the layer is +band.
+    """
+    band = np.float32(sup.band)
+    u = sup.values
+    layer = np.full(u.shape, band, dtype=np.float32)
+    inside = u <= 0
+    layer[inside] = np.minimum(-u[inside], band)
+    cand = np.argwhere((u > 0) & (tube.values < band))
+    if len(cand) and len(sites):
+        # an unbalanced tree answers the many "nothing within the bound" queries ~3x faster
+        tree = cKDTree(sites, balanced_tree=False, compact_nodes=False)
+        d, _ = tree.query(
+            (cand + sup.offset) * sup.voxel, distance_upper_bound=t + float(band), workers=-1
+        )
+        idx = tuple(cand.T)
+        layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
+    return layer
 
 
 def _oriented_box(centre, axes, half, like: LevelSet) -> LevelSet:
@@ -160,38 +234,33 @@ def _oriented_box(centre, axes, half, like: LevelSet) -> LevelSet:
 
 def build_flange(
     params: FlangeParams,
-    support: LevelSet,
+    support: Support,
     solid: LevelSet,
     shadow: LevelSet | None = None,
 ) -> Flange:
-    """One flange on ``support`` (bone ∪ solid, exact to ``thickness`` outside).
+    """One flange on ``support`` (bone ∪ scaffold bodies, :func:`support_surface`).
 
     ``shadow`` is the body's bone shadow (its approach); the plate is trimmed by it so that
     the flange does not stop its body from sliding in.
     """
     t = params.thickness
-    if support.band < t + support.voxel:
-        raise ParameterError(
-            f"support band {support.band:.2f} mm is narrower than the flange thickness {t} mm "
-            "plus a voxel: build it with support_surface()"
-        )
     proj = project_line(support, params.line)
     s = np.linspace(0.0, 1.0, len(proj))
     widths = params.width_at(0.5 * (s[:-1] + s[1:]))
     segs = np.stack([proj[:-1], proj[1:]], axis=1)
     tube = fields.capsules(segs, 0.5 * widths, support.voxel, band=support.band)
-    # pad the box so the plate (t above the surface) fits
-    pad = int(np.ceil(t / tube.voxel)) + 1
-    tube = resize(tube, tube.offset - pad, tuple(int(x + 2 * pad) for x in tube.shape))
-    sup = resize(support, tube.offset, tube.shape)
-    layer = np.maximum(-sup.values, sup.values - np.float32(t))
+    # the plate lies inside the tube; the surface it measures its height to may lie beyond
+    pad = int(np.ceil((t + support.band) / tube.voxel)) + 1
+    sites = support.box(tube.offset - pad, tuple(int(x + 2 * pad) for x in tube.shape))
+    sl = tuple(slice(pad, pad + n) for n in tube.shape)
+    sup = LevelSet(sites.values[sl], tube.offset, tube.voxel, sites.band)
+    layer = _plate_layer(sup, surface_points(sites), tube, t)
     plate = LevelSet(np.maximum(layer, tube.values), tube.offset, tube.voxel, support.band)
     normals = _normals(support, proj)
     holes = _screw_holes(params, proj, normals)
     for p0, p1 in holes:
-        plate = composite.difference(
-            plate, fields.cylinder(p0, p1, 0.5 * params.screw_diameter, like=plate)
-        )
+        hole = fields.cylinder(p0, p1, 0.5 * params.screw_diameter, plate.voxel, band=plate.band)
+        plate = composite.difference(plate, hole)
     if shadow is not None:
         plate = composite.difference(plate, shadow)
     if plate.is_empty:
@@ -251,8 +320,12 @@ def _solid_region(params: FlangeParams, proj, normals, plate: LevelSet, solid: L
     )
     if params.root <= 0:
         return plate
-    boxed = _oriented_box(centre, np.stack([tdir, across, n]), half, solid)
-    root = composite.intersection(solid, boxed)
+    axes = np.stack([tdir, across, n])
+    reach = np.abs(axes).T @ half  # half-extents of the oriented box's axis-aligned bounds
+    off, shape = index_box(centre - reach, centre + reach, solid.voxel, pad_mm=solid.band)
+    local = resize(solid, off, shape)
+    boxed = _oriented_box(centre, axes, half, local)
+    root = composite.intersection(local, boxed)
     return composite.union(plate, root)
 
 

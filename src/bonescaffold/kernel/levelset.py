@@ -193,6 +193,9 @@ def overlap_slices(
 
 def resize(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
     """The same field on another index box: copied where the boxes overlap, background elsewhere."""
+    offset = np.asarray(offset, dtype=np.int64).reshape(3)
+    if tuple(shape) == ls.shape and np.array_equal(offset, ls.offset):
+        return ls.copy()
     out = LevelSet.empty(offset, shape, ls.voxel, ls.band)
     sl = overlap_slices(out, ls)
     if sl is not None:

@@ -653,3 +653,31 @@ def levelset_to_mesh(
     if adaptivity > 0.0:
         verts, faces = decimate(verts, faces, ls, adaptivity=adaptivity, min_edge=min_edge, iso=iso)
     return Mesh(verts, faces)
+
+
+def surface_points(ls: LevelSet, iso: float = 0.0) -> np.ndarray:
+    """Points (m, 3), mm, where the zero level crosses the lattice edges (linear interpolation).
+
+    These are the marching-cubes vertices without the triangles: a dense sampling of the
+    surface (no surface point is farther than about one voxel from one), cheap to get from any
+    box and a good site set for closest-point queries (cKDTree).
+    """
+    f = ls.values if iso == 0.0 else ls.values - np.float32(iso)
+    neg = f < 0
+    h = ls.voxel
+    out = []
+    for a in range(3):
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[a], hi[a] = slice(0, -1), slice(1, None)
+        ijk = np.argwhere(neg[tuple(lo)] != neg[tuple(hi)])
+        if len(ijk) == 0:
+            continue
+        v0 = f[tuple(ijk.T)].astype(np.float64)
+        nxt = ijk.copy()
+        nxt[:, a] += 1
+        v1 = f[tuple(nxt.T)].astype(np.float64)
+        p = (ijk + ls.offset).astype(np.float64)
+        p[:, a] += v0 / (v0 - v1)
+        out.append(p * h)
+    return np.concatenate(out) if out else np.empty((0, 3))

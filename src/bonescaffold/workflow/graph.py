@@ -19,17 +19,25 @@ from typing import Any
 from ..atomic import atomic_open
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+#: memory key prefix of an incremental stage's last result (not a content hash: never pickled)
+_LAST = "last:"
 
 
 @dataclass(frozen=True)
 class Stage:
-    """One step: ``run(params, *upstream_results) -> result``; ``params(recipe) -> JSON-able``."""
+    """One step: ``run(params, *upstream_results) -> result``; ``params(recipe) -> JSON-able``.
+
+    An ``incremental`` stage is also handed ``prev=``, its result for the recipe it last ran
+    or was served for (or None), so it can patch that result where the edit reaches instead of
+    starting over. It must return exactly what a run from scratch would return.
+    """
 
     name: str
     deps: tuple[str, ...]
     params: Callable[[Any], Any]
     run: Callable[..., Any]
+    incremental: bool = False
 
 
 def canonical_json(value: Any) -> str:
@@ -74,20 +82,25 @@ class Graph:
 
     def get(self, name: str) -> Any:
         k = self.key(name)
+        st = self.stages[name]
         if k in self.memory:
-            return self.memory[k]
+            return self._served(st, self.memory[k])
         disk = self._disk_path(name, k)
         if disk is not None and disk.exists():
             with open(disk, "rb") as fh:
                 result = pickle.load(fh)
             self.memory[k] = result
-            return result
-        st = self.stages[name]
+            return self._served(st, result)
         inputs = [self.get(d) for d in st.deps]
         if self.on_start:
             self.on_start(name)
         t0 = time.perf_counter()
-        result = st.run(st.params(self.recipe), *inputs)
+        if st.incremental:
+            prev = self.memory.get(_LAST + name)
+            result = st.run(st.params(self.recipe), *inputs, prev=prev)
+            self.memory[_LAST + name] = result
+        else:
+            result = st.run(st.params(self.recipe), *inputs)
         dt = time.perf_counter() - t0
         self.ran.append(name)
         self.timings[name] = dt
@@ -97,6 +110,11 @@ class Graph:
         if disk is not None:
             with atomic_open(disk) as fh:
                 pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        return result
+
+    def _served(self, st: Stage, result: Any) -> Any:
+        if st.incremental:  # the next edit patches what the user last saw
+            self.memory[_LAST + st.name] = result
         return result
 
     def with_recipe(self, recipe: Any) -> Graph:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..design import approach as approach_mod
 from ..design import cavity_fill, flanges, split
-from ..design.clearance import apply_clearance
+from ..design.finish import FinishedBody, finish_body
 from ..design.frame import Cylinder
 from ..design.roi import isolate_roi
 from ..kernel import composite
@@ -110,7 +110,7 @@ def bodies_stage(p: dict, envelope: LevelSet, bone: LevelSet, *shadows: LevelSet
     if len(dirs) == 1:
         solid = composite.difference(envelope, shadows[0])
         solid, _ = approach_mod.keep_large_components(solid, np.pi / 6.0)
-        return Bodies({"a": solid}, dirs, ["a"], None)
+        return Bodies({"a": composite.crop_to_inside(solid)}, dirs, ["a"], None)
     cyl = Cylinder(**p["roi"])
     centre = 0.5 * (np.asarray(cyl.p0) + np.asarray(cyl.p1))
     plane = split.split_plane(
@@ -119,35 +119,31 @@ def bodies_stage(p: dict, envelope: LevelSet, bone: LevelSet, *shadows: LevelSet
     two = split.split_bodies(
         envelope, bone, dirs["a"], dirs["b"], plane, shadows={"a": shadows[0], "b": shadows[1]}
     )
-    return Bodies(two.bodies, two.directions, two.order, plane)
+    # cropped: every later step (flanges, clearance, porous, insertion) scales with the box
+    cropped = {k: composite.crop_to_inside(v) for k, v in two.bodies.items()}
+    return Bodies(cropped, two.directions, two.order, plane)
 
 
-def support_stage(p: dict, bone: LevelSet, bodies: Bodies):
-    if p["max_thickness"] == 0:
-        return None
-    union = composite.union_all(list(bodies.solids.values()))
-    return flanges.support_surface(bone, union, p["max_thickness"])
+def flange_stage(p: dict, bone: LevelSet, bodies: Bodies, shadow: LevelSet) -> flanges.Flange:
+    """One flange on bone ∪ bodies, trimmed by its body's shadow (computed in its own box)."""
+    fp = flanges.FlangeParams(**p["flange"])
+    support = flanges.support_surface(bone, *bodies.solids.values())
+    return flanges.build_flange(fp, support, bodies.solids[fp.body], shadow=shadow)
 
 
-def flanges_stage(p: dict, bodies: Bodies, support, *shadows: LevelSet):
-    shadow_of = dict(zip(p["bodies"], shadows, strict=True))
-    out: dict[str, list[flanges.Flange]] = {k: [] for k in p["bodies"]}
-    for fp in (flanges.FlangeParams(**f) for f in p["flange"]):
-        body = bodies.solids[fp.body]
-        out[fp.body].append(flanges.build_flange(fp, support, body, shadow=shadow_of[fp.body]))
-    return out
+def solid_body_stage(p: dict, bodies: Bodies, *flange_list, prev=None) -> FinishedBody:
+    """One body finished (flanges fused, clearance, specks dropped); patched on flange edits."""
+    return finish_body(bodies.solids[p["body"]], list(flange_list), p["clearance_mm"], prev=prev)
 
 
-def solids_stage(p: dict, bodies: Bodies, flange_sets) -> Solids:
-    solids, regions = {}, {}
-    for name, solid in bodies.solids.items():
-        fused, region = flanges.add_flanges(solid, flange_sets.get(name, []))
-        cleared = apply_clearance(composite.crop_to_inside(fused), p["clearance_mm"])
-        # the offset can leave specks of a few samples where the body was one voxel thin
-        min_frag = max(np.pi / 6.0, 8 * cleared.voxel**3)
-        solids[name], _ = approach_mod.keep_large_components(cleared, min_frag)
-        regions[name] = region
-    return Solids(solids, regions, flange_sets)
+def solids_stage(p: dict, *finished: FinishedBody) -> Solids:
+    names = p["bodies"]
+    by_name = dict(zip(names, finished, strict=True))
+    return Solids(
+        {k: f.solid for k, f in by_name.items()},
+        {k: f.region for k, f in by_name.items()},
+        {k: list(f.flanges) for k, f in by_name.items()},
+    )
 
 
 def _mesh(ls: LevelSet, p: dict):
@@ -329,7 +325,7 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 shadow_stage,
             )
         )
-    stages += [
+    stages.append(
         Stage(
             "bodies",
             ("envelope", "bone", *shadow_names),
@@ -339,26 +335,33 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 "split": r.split.model_dump(mode="json") if len(r.bodies) == 2 else None,
             },
             bodies_stage,
-        ),
-        Stage(
-            "support",
-            ("bone", "bodies"),
-            lambda r: {"max_thickness": max((f.thickness for f in r.flange), default=0.0)},
-            support_stage,
-        ),
-        Stage(
-            "flanges",
-            ("bodies", "support", *shadow_names),
-            lambda r: {
-                "flange": [f.model_dump(mode="json") for f in r.flange],
-                "bodies": list(r.bodies),
-            },
-            flanges_stage,
-        ),
+        )
+    )
+    for i, f in enumerate(r.flange):
+        stages.append(
+            Stage(
+                f"flange_{i}",
+                ("bone", "bodies", f"shadow_{f.body}"),
+                lambda r, i=i: {"flange": r.flange[i].model_dump(mode="json")},
+                flange_stage,
+            )
+        )
+    for name in bodies:
+        mine = tuple(f"flange_{i}" for i, f in enumerate(r.flange) if f.body == name)
+        stages.append(
+            Stage(
+                f"solid_{name}",
+                ("bodies", *mine),
+                lambda r, name=name: {"body": name, "clearance_mm": r.clearance_mm},
+                solid_body_stage,
+                incremental=True,
+            )
+        )
+    stages += [
         Stage(
             "solids",
-            ("bodies", "flanges"),
-            lambda r: {"clearance_mm": r.clearance_mm},
+            tuple(f"solid_{b}" for b in bodies),
+            lambda r: {"bodies": list(r.bodies)},
             solids_stage,
         ),
         Stage("bone_out_mesh", ("bone",), lambda r: _export(r), mesh_roi_stage),
