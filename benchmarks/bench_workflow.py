@@ -2,8 +2,9 @@
 
 For each voxel size (in a fresh process, so peak memory is its own): every stage's time on a
 cold run, then the latency of the surgeon's edits with the cache warm — flange, guide curve,
-approach angle, cavity convexity, architecture — each as the time to recompute everything the
-edit touches (including meshing the solids) and the list of stages that re-ran.
+approach angle, cavity convexity, architecture — each as the time until the solid scaffold and
+its meshes are updated (what the surgeon looks at), the time until everything is (insertion
+check, porous bodies, evaluation), and the list of stages that re-ran.
 
     .venv/bin/python benchmarks/bench_workflow.py [--voxels 0.4 0.3 0.2] [--no-porous]
 """
@@ -16,8 +17,6 @@ import resource
 import subprocess
 import sys
 import time
-
-TARGETS = ["solid_meshes", "insertion"]
 
 
 def _edits(r):
@@ -60,28 +59,44 @@ def _edits(r):
     return out
 
 
+GEOMETRY = ["solids", "solid_meshes"]  # what the surgeon looks at after an edit
+
+
+def _timed(wf, targets) -> float:
+    t0 = time.perf_counter()
+    for t in targets:
+        wf.get(t)
+    return time.perf_counter() - t0
+
+
 def one(voxel: float, porous: bool) -> dict:
     from bonescaffold.workflow.demo import phantom_recipe
     from bonescaffold.workflow.run import Workflow
 
     r = phantom_recipe(voxel=voxel, porous=porous)
-    targets = TARGETS + (["evaluation"] if porous else [])
+    rest = ["insertion"] + (["evaluation"] if porous else [])
     # JIT warm-up on a coarse copy so compile time is not counted as stage time
     warm = Workflow(phantom_recipe(voxel=0.5, porous=porous))
-    for t in targets:
+    for t in GEOMETRY + rest:
         warm.get(t)
     wf = Workflow(r)
-    t0 = time.perf_counter()
-    for t in targets:
-        wf.get(t)
-    cold = time.perf_counter() - t0
-    res = {"cold_s": cold, "stages": dict(wf.graph.timings), "edits": {}}
+    t_solid = _timed(wf, GEOMETRY)
+    t_rest = _timed(wf, rest)
+    timings = dict(wf.graph.timings)
+    res = {
+        "cold_s": t_solid + t_rest,
+        "solid_cold_s": t_solid,
+        "cavity_fill_s": timings.get("sections", 0.0) + timings.get("envelope", 0.0),
+        "stages": timings,
+        "edits": {},
+    }
     for label, update in _edits(r).items():
         wf2 = wf.edit(r.model_copy(update=update))
-        t0 = time.perf_counter()
-        for t in targets:
-            wf2.get(t)
-        res["edits"][label] = (time.perf_counter() - t0, sorted(wf2.graph.ran))
+        geo = _timed(wf2, GEOMETRY)
+        full = geo + _timed(wf2, rest)
+        res["edits"][label] = (geo, full, sorted(wf2.graph.ran))
+        # the next edit starts again from the original recipe, as a surgeon trying options
+        _timed(wf, GEOMETRY + rest)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return res
 
@@ -109,15 +124,25 @@ def main() -> None:
     print("|---|" + "---|" * len(hs))
     for s in stages:
         print(f"| {s} | " + " | ".join(f"{results[h]['stages'].get(s, 0):.2f}" for h in hs) + " |")
-    print("| **total** | " + " | ".join(f"**{results[h]['cold_s']:.1f}**" for h in hs) + " |")
+    for key, label in (
+        ("cavity_fill_s", "cavity fill (sections + envelope)"),
+        ("solid_cold_s", "whole solid scaffold incl. meshes, from the input"),
+        ("cold_s", "**whole recipe**"),
+    ):
+        print(f"| {label} | " + " | ".join(f"{results[h][key]:.2f}" for h in hs) + " |")
     print("| peak RSS MB | " + " | ".join(f"{results[h]['peak_rss_mb']:.0f}" for h in hs) + " |")
-    print("\nWarm edits: seconds to recompute (stages re-run at the last voxel size)\n")
+    print(
+        "\nWarm edits: seconds until the solid scaffold and its meshes are updated, and (after /)"
+    )
+    print("until everything is (insertion check, porous bodies, evaluation)\n")
     print("| edit | " + " | ".join(f"{h} mm" for h in hs) + " | stages re-run |")
     print("|---|" + "---|" * len(hs) + "---|")
     for label in results[hs[0]]["edits"]:
-        times = " | ".join(f"{results[h]['edits'][label][0]:.2f}" for h in hs)
-        ran = ", ".join(results[hs[-1]]["edits"][label][1])
-        print(f"| {label} | {times} | {ran} |")
+        cells = " | ".join(
+            f"{results[h]['edits'][label][0]:.2f} / {results[h]['edits'][label][1]:.2f}" for h in hs
+        )
+        ran = ", ".join(results[hs[-1]]["edits"][label][2])
+        print(f"| {label} | {cells} | {ran} |")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import BonescaffoldError, ParameterError
+from .runtime import tune_allocation
 
 EXIT_ERROR = 2
 EXIT_NOT_PRINTABLE = 1
@@ -295,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    tune_allocation()
     try:
         return int(args.func(args))
     except BonescaffoldError as err:

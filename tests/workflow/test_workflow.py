@@ -28,7 +28,7 @@ def warm(recipe):
     return wf
 
 
-GEOMETRY_TAIL = {"solid_a", "solids", "solid_meshes", "insertion"}
+GEOMETRY_TAIL = {"solid_a", "solids", "solid_mesh_a", "solid_meshes", "insertion"}
 
 
 def _all_flanges(wf) -> set[str]:
@@ -63,8 +63,8 @@ def test_guide_curve_edit_reruns_fill_and_after(warm):
     curve = [(x + 0.5, y, z) for x, y, z in warm.recipe.guided.curves[0]]
     guided = warm.recipe.guided.model_copy(update={"curves": (tuple(curve),)})
     ran = _rerun(warm, guided=guided)
-    assert ran == {"sections", "envelope", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
-    assert "bone" not in ran and "shadow_a" not in ran
+    assert ran == {"envelope", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
+    assert "bone" not in ran and "shadow_a" not in ran and "sections" not in ran
 
 
 def _moved(f, dz: float):
@@ -237,4 +237,4 @@ def test_architecture_edit_reruns_only_porous(porous_run):
     wf2 = wf.edit(wf.recipe.model_copy(update={"porous": {"a": pp}}))
     wf2.get("evaluation")
     wf2.get("solid_meshes")
-    assert set(wf2.graph.ran) == {"porous_a", "porous_mesh_a", "evaluation"}
+    assert set(wf2.graph.ran) == {"porous_a", "porous_mesh_a", "evaluation_a", "evaluation"}

@@ -15,17 +15,22 @@ For each of ``n_layers`` planes normal to the ROI axis between the cylinder's ca
    where a mesh loft is not), closed by the caps and cut by the cylinder.
 
 Planes are also placed at every guide-curve vertex, so the envelope passes through each one.
+The ``n_layers`` base planes (:func:`compute_sections`) do not depend on the guide curves; the
+planes at guide vertices are added by :func:`add_guide_planes`, so a guide edit recomputes only
+those few planes, the fill and the loft.
+
+2-D distances (:func:`polygon_sdf`) are exact within a radius ``R`` of the curve and within one
+pixel beyond it; :func:`_exact_radius` chooses ``R`` so that the loft reads exact values wherever
+its result is not clamped (see there).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from matplotlib.path import Path as MplPath
 from numba import njit, prange
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 from skimage import measure as skmeasure
 
@@ -35,6 +40,13 @@ from .frame import Cylinder, Frame
 
 #: 2-D distance used where a plane has no bone section (the layer is empty there)
 _FAR = 1e6
+#: pixels of margin added to the exact radius of the 2-D fields (bilinear reads + rounding)
+_MARGIN_PX = 3.0
+#: the exact radius never exceeds this many pixels beyond the band (cost grows as R²); past it
+#: the fields are still within one pixel of exact
+_MAX_RADIUS_PX = 40.0
+#: directions at which the support functions of two hulls are compared (their Hausdorff distance)
+_N_SUPPORT = 512
 
 
 class CavityFillParams(BaseModel):
@@ -71,10 +83,14 @@ class Layer:
     """One cutting plane: its axial position and its 2-D fields on the plane's grid (mm)."""
 
     w: float
-    bone: np.ndarray  # 2-D signed distance of the bone section (masked to the disk)
+    bone: np.ndarray  # the bone ∩ disk section as sampled: exact within ``bone_exact_mm``
     hull: np.ndarray  # 2-D signed distance of the convex hull (or +FAR when empty)
     hull_polygon: np.ndarray  # (k, 2) convex hull vertices (u, v), CCW, or (0, 2)
     fill: np.ndarray = field(default=None)  # after convexity and guides
+    exact_mm: float = 0.0  # ``hull`` is exact within this distance of the hull (mm)
+    guide: bool = False  # a plane placed at a guide-curve vertex (not a base plane)
+    bone_curves: list = field(default_factory=list)  # closed zero-level curves of ``bone``
+    bone_exact_mm: float = np.inf  # beyond it ``bone`` is clamped; see :func:`bone_field`
 
 
 @dataclass
@@ -88,38 +104,367 @@ class Envelope:
     grid_v: np.ndarray
 
 
-# 2-D helpers ----------------------------------------------------------------------------------
-def _edt_signed(inside: np.ndarray, h: float) -> np.ndarray:
-    """Signed 2-D distance (mm) of a pixel mask, half a pixel to the boundary."""
-    if not inside.any():
-        return np.full(inside.shape, _FAR)
-    d_out = ndimage.distance_transform_edt(~inside) * h - 0.5 * h
-    d_in = ndimage.distance_transform_edt(inside) * h - 0.5 * h
-    return np.where(inside, -d_in, d_out)
+# 2-D distance to closed polylines ---------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _seg_d2(x, y, ax, ay, bx, by):  # pragma: no cover - jitted
+    """Squared distance from (x, y) to the segment a–b."""
+    dx, dy = bx - ax, by - ay
+    px, py = x - ax, y - ay
+    dd = dx * dx + dy * dy
+    t = 0.0
+    if dd > 0.0:
+        t = min(max((px * dx + py * dy) / dd, 0.0), 1.0)
+    ex, ey = px - t * dx, py - t * dy
+    return ex * ex + ey * ey
 
 
-def _segment_distance(pu: np.ndarray, pv: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Distance (mm) from grid points to the closed polyline ``poly`` (k, 2)."""
-    a = poly
-    b = np.roll(poly, -1, axis=0)
-    best = np.full(pu.shape, np.inf)
-    for (ax, ay), (bx, by) in zip(a, b, strict=True):
-        dx, dy = bx - ax, by - ay
-        dd = dx * dx + dy * dy
-        t = np.clip(((pu - ax) * dx + (pv - ay) * dy) / dd, 0.0, 1.0) if dd > 0 else 0.0
-        ex, ey = pu - ax - t * dx, pv - ay - t * dy
-        np.minimum(best, ex * ex + ey * ey, out=best)
-    return np.sqrt(best)
+@njit(cache=True, inline="always")
+def _clip(lo, hi, c0, c1, tol):  # pragma: no cover - jitted
+    """Clip [lo, hi] to {v : c0 + c1·v ≥ −tol}."""
+    if c1 > 0.0:
+        lo = max(lo, (-tol - c0) / c1)
+    elif c1 < 0.0:
+        hi = min(hi, (-tol - c0) / c1)
+    elif c0 < -tol:
+        hi = lo - 1.0
+    return lo, hi
 
 
-def polygon_sdf(pu: np.ndarray, pv: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Signed distance (mm, negative inside) to a simple closed polygon (k, 2)."""
-    d = _segment_distance(pu, pv, poly)
-    pts = np.stack([pu.ravel(), pv.ravel()], axis=1)
-    inside = MplPath(poly, closed=False).contains_points(pts).reshape(pu.shape)
-    return np.where(inside, -d, d)
+@njit(cache=True, inline="always")
+def _feature_range(f, x, ax, ay, bx, by, prev, radius, h, eps):  # pragma: no cover - jitted
+    """v-interval where the row u = x meets the nearest-point region of feature ``f``: for
+    f < ns the slab of segment f (foot of the perpendicular on it, within ``radius``), else the
+    wedge of vertex f − ns (beyond the end of the previous segment and before the start of the
+    next, within ``radius``). Padded by ``eps`` (mm) and half a pixel of radius."""
+    ns = ax.size
+    re = radius + 0.5 * h
+    lo, hi = -np.inf, np.inf
+    if f < ns:
+        x0, y0 = ax[f], ay[f]
+        dx, dy = bx[f] - x0, by[f] - y0
+        ln = np.sqrt(dx * dx + dy * dy)
+        if ln == 0.0:
+            return 1.0, 0.0
+        # 0 ≤ (p − a)·d ≤ |d|²   and   |(p − a) × d| ≤ re·|d|
+        px = x - x0
+        lo, hi = _clip(lo, hi, px * dx - y0 * dy, dy, eps * ln)
+        lo, hi = _clip(lo, hi, ln * ln - px * dx + y0 * dy, -dy, eps * ln)
+        lo, hi = _clip(lo, hi, re * ln - px * dy - y0 * dx, dx, 0.0)
+        lo, hi = _clip(lo, hi, re * ln + px * dy + y0 * dx, -dx, 0.0)
+        return lo, hi
+    k = f - ns  # vertex k = start of segment k = end of segment prev[k]
+    vx, vy = ax[k], ay[k]
+    q = prev[k]
+    r2 = re * re - (x - vx) * (x - vx)
+    if r2 < 0.0:
+        return 1.0, 0.0
+    r = np.sqrt(r2)
+    lo, hi = vy - r, vy + r
+    px = x - vx
+    dx, dy = bx[q] - ax[q], by[q] - ay[q]  # previous segment: (p − v)·d_prev ≥ 0
+    lo, hi = _clip(lo, hi, px * dx - vy * dy, dy, eps * np.sqrt(dx * dx + dy * dy))
+    dx, dy = bx[k] - ax[k], by[k] - ay[k]  # next segment: (p − v)·d_next ≤ 0
+    lo, hi = _clip(lo, hi, -px * dx + vy * dy, -dy, eps * np.sqrt(dx * dx + dy * dy))
+    return lo, hi
 
 
+@njit(cache=True, parallel=True)
+def _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg):  # pragma: no cover - jitted
+    """Exact squared distance and nearest segment for every pixel within ``radius`` of a segment.
+
+    The nearest point of the polyline to a pixel is either the foot of its perpendicular on a
+    segment (the pixel lies in that segment's slab) or a vertex (the pixel lies in the vertex's
+    wedge between the normals of its two segments), so evaluating each segment on its slab and
+    the two segments of each vertex on its wedge, all cut at ``radius``, finds the exact minimum
+    for every pixel within ``radius``: work ∝ the band's area, not segments × area. Rows are
+    split in chunks over the threads; features are visited in a fixed order (deterministic)."""
+    nu, nv = d2.shape
+    ns = ax.size
+    r2 = radius * radius
+    v0 = gv[0]
+    h = gv[1] - gv[0]
+    re = radius + 0.5 * h
+    eps = 1e-3 * h
+    nchunk = min(nu, 64)
+    for c in prange(nchunk):
+        i0 = c * nu // nchunk
+        i1 = (c + 1) * nu // nchunk
+        for f in range(2 * ns):
+            if f < ns:
+                umin = min(ax[f], bx[f]) - re
+                umax = max(ax[f], bx[f]) + re
+            else:
+                umin = ax[f - ns] - re
+                umax = ax[f - ns] + re
+            ilo = max(i0, int(np.ceil((umin - gu[0]) / h)))
+            ihi = min(i1 - 1, int(np.floor((umax - gu[0]) / h)))
+            for i in range(ilo, ihi + 1):
+                x = gu[i]
+                lo, hi = _feature_range(f, x, ax, ay, bx, by, prev, radius, h, eps)
+                lo = (lo - v0) / h
+                hi = (hi - v0) / h
+                if not (hi >= lo) or hi < 0.0 or lo > nv - 1:
+                    continue
+                jlo = max(int(np.ceil(max(lo, 0.0))), 0)
+                jhi = min(int(np.floor(min(hi, nv - 1.0))), nv - 1)
+                s0 = f if f < ns else prev[f - ns]
+                s1 = f if f < ns else f - ns
+                for j in range(jlo, jhi + 1):
+                    e = _seg_d2(x, gv[j], ax[s0], ay[s0], bx[s0], by[s0])
+                    s = s0
+                    if s1 != s0:
+                        e1 = _seg_d2(x, gv[j], ax[s1], ay[s1], bx[s1], by[s1])
+                        if e1 < e:
+                            e, s = e1, s1
+                    if e < r2 and e < d2[i, j]:
+                        d2[i, j] = e
+                        seg[i, j] = s
+
+
+@njit(cache=True, inline="always")
+def _candidate(x, y, s, bs, best, ax, ay, dx, dy, idd):  # pragma: no cover - jitted
+    """The better of (best, bs) and segment ``s`` (−1: none) for the point (x, y)."""
+    if s < 0 or s == bs:
+        return best, bs
+    px, py = x - ax[s], y - ay[s]
+    t = min(max((px * dx[s] + py * dy[s]) * idd[s], 0.0), 1.0)
+    ex, ey = px - t * dx[s], py - t * dy[s]
+    e = ex * ex + ey * ey
+    if e < best:
+        return e, s
+    return best, bs
+
+
+@njit(cache=True)
+def _propagate(gu, gv, ax, ay, bx, by, radius, d2, seg):  # pragma: no cover - jitted
+    """Far field: each pixel beyond ``radius`` takes the nearest of its neighbours' segments
+    (two raster passes of the 8-neighbourhood, exact point–segment distances), so it holds the
+    distance to a real segment of the curve: never below the exact distance, and within a small
+    fraction of a pixel of it. Pixels the passes cannot reach (no segment near the grid) are
+    done by brute force."""
+    nu, nv = d2.shape
+    r2 = radius * radius
+    ns = ax.size
+    dx = bx - ax
+    dy = by - ay
+    idd = np.zeros(ns)
+    for s in range(ns):
+        dd = dx[s] * dx[s] + dy[s] * dy[s]
+        idd[s] = 1.0 / dd if dd > 0.0 else 0.0
+    fixed = d2 < r2
+    for i in range(nu):  # top → bottom: from the row above and the left, then from the right
+        x = gu[i]
+        for j in range(nv):
+            if fixed[i, j]:
+                continue
+            y = gv[j]
+            best, bs = d2[i, j], seg[i, j]
+            if i > 0:
+                best, bs = _candidate(x, y, seg[i - 1, j], bs, best, ax, ay, dx, dy, idd)
+                if j > 0:
+                    best, bs = _candidate(x, y, seg[i - 1, j - 1], bs, best, ax, ay, dx, dy, idd)
+                if j < nv - 1:
+                    best, bs = _candidate(x, y, seg[i - 1, j + 1], bs, best, ax, ay, dx, dy, idd)
+            if j > 0:
+                best, bs = _candidate(x, y, seg[i, j - 1], bs, best, ax, ay, dx, dy, idd)
+            d2[i, j] = best
+            seg[i, j] = bs
+        for j in range(nv - 2, -1, -1):
+            if not fixed[i, j]:
+                d2[i, j], seg[i, j] = _candidate(
+                    x, gv[j], seg[i, j + 1], seg[i, j], d2[i, j], ax, ay, dx, dy, idd
+                )
+    for i in range(nu - 1, -1, -1):  # bottom → top: from the row below and the right, then left
+        x = gu[i]
+        for j in range(nv - 1, -1, -1):
+            if fixed[i, j]:
+                continue
+            y = gv[j]
+            best, bs = d2[i, j], seg[i, j]
+            if i < nu - 1:
+                best, bs = _candidate(x, y, seg[i + 1, j], bs, best, ax, ay, dx, dy, idd)
+                if j > 0:
+                    best, bs = _candidate(x, y, seg[i + 1, j - 1], bs, best, ax, ay, dx, dy, idd)
+                if j < nv - 1:
+                    best, bs = _candidate(x, y, seg[i + 1, j + 1], bs, best, ax, ay, dx, dy, idd)
+            if j < nv - 1:
+                best, bs = _candidate(x, y, seg[i, j + 1], bs, best, ax, ay, dx, dy, idd)
+            d2[i, j] = best
+            seg[i, j] = bs
+        for j in range(1, nv):
+            if not fixed[i, j]:
+                d2[i, j], seg[i, j] = _candidate(
+                    x, gv[j], seg[i, j - 1], seg[i, j], d2[i, j], ax, ay, dx, dy, idd
+                )
+    for i in range(nu):
+        for j in range(nv):
+            if seg[i, j] < 0:
+                for s in range(ns):
+                    e = _seg_d2(gu[i], gv[j], ax[s], ay[s], bx[s], by[s])
+                    if e < d2[i, j]:
+                        d2[i, j] = e
+                        seg[i, j] = s
+
+
+@njit(cache=True, parallel=True)
+def _even_odd(gu, gv, ax, ay, bx, by, inside):  # pragma: no cover - jitted
+    """Crossing-number fill: per row u = gu[i], the crossings of the segments, sorted; a pixel
+    is inside when an odd number of them lie below it in v (half-open rule at vertices)."""
+    nu, nv = inside.shape
+    ns = ax.size
+    for i in prange(nu):
+        x = gu[i]
+        buf = np.empty(ns)
+        m = 0
+        for s in range(ns):
+            if (ax[s] > x) != (bx[s] > x):
+                buf[m] = ay[s] + (x - ax[s]) * (by[s] - ay[s]) / (bx[s] - ax[s])
+                m += 1
+        c = np.sort(buf[:m])
+        k = 0
+        for j in range(nv):
+            y = gv[j]
+            while k < m and c[k] < y:
+                k += 1
+            inside[i, j] = (k & 1) == 1
+
+
+@njit(cache=True)
+def _simplify(ax, ay, prev, tol):  # pragma: no cover - jitted
+    """Greedy simplification of closed rings (segment k runs from vertex k to the vertex that
+    segment k + 1 starts at; ``prev`` gives the ring structure): each kept chord has every
+    skipped vertex within ``tol`` of it, so the simplified curve is within ``tol`` (Hausdorff,
+    both ways) of the original. Returns the kept chords (ax, ay, bx, by) and, per original
+    segment, the chord that covers it."""
+    ns = ax.size
+    keep_a = np.empty(ns, dtype=np.int64)
+    keep_b = np.empty(ns, dtype=np.int64)
+    cover = np.empty(ns, dtype=np.int64)
+    m = 0
+    start = 0
+    while start < ns:
+        end = start  # the ring is start .. end (prev[start] == end)
+        while end + 1 < ns and prev[end + 1] == end:
+            end += 1
+        n = end - start + 1
+        i = 0
+        while i < n:
+            e = i + 1  # chord from vertex i to vertex e (mod n), as long as it stays within tol
+            while e < n and e - i < 64:
+                c = e + 1
+                cx, cy = ax[start + (c % n)], ay[start + (c % n)]
+                x0, y0 = ax[start + i], ay[start + i]
+                ok = True
+                for q in range(i + 1, c):
+                    d = _seg_d2(ax[start + q], ay[start + q], x0, y0, cx, cy)
+                    if d > tol * tol:
+                        ok = False
+                        break
+                if not ok:
+                    break
+                e = c
+            keep_a[m] = start + i
+            keep_b[m] = start + (e % n)
+            for q in range(i, e):
+                cover[start + q] = m
+            m += 1
+            i = e
+        start = end + 1
+    sax = np.empty(m)
+    say = np.empty(m)
+    sbx = np.empty(m)
+    sby = np.empty(m)
+    for k in range(m):
+        sax[k], say[k] = ax[keep_a[k]], ay[keep_a[k]]
+        sbx[k], sby[k] = ax[keep_b[k]], ay[keep_b[k]]
+    return sax, say, sbx, sby, cover
+
+
+@njit(cache=True)
+def _far_field(gu, gv, ax, ay, prev, radius, d2, seg):  # pragma: no cover - jitted
+    """Fill the pixels beyond ``radius`` by propagation (:func:`_propagate`) over the curve
+    simplified to within 0.05 pixel (the far field needs no more, and short segments make the
+    propagation slow); at least ``radius``."""
+    h = gv[1] - gv[0]
+    sax, say, sbx, sby, cover = _simplify(ax, ay, prev, 0.05 * h)
+    r2 = radius * radius
+    nu, nv = d2.shape
+    far = np.zeros(d2.shape, dtype=np.bool_)
+    for i in range(nu):
+        for j in range(nv):
+            if seg[i, j] >= 0:
+                seg[i, j] = cover[seg[i, j]]
+            else:
+                far[i, j] = True
+    _propagate(gu, gv, sax, say, sbx, sby, radius, d2, seg)
+    for i in range(nu):
+        for j in range(nv):
+            if far[i, j]:
+                d2[i, j] = max(d2[i, j], r2)
+
+
+def _segments(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Start and end coordinates (ax, ay, bx, by) of the segments of closed polylines."""
+    if not curves:
+        z = np.zeros(0)
+        return z, z, z, z
+    a = np.concatenate([np.asarray(c, dtype=np.float64) for c in curves])
+    b = np.concatenate([np.roll(np.asarray(c, dtype=np.float64), -1, axis=0) for c in curves])
+    return (np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]),
+            np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]))  # fmt: skip
+
+
+def _previous(curves) -> np.ndarray:
+    """Index of the segment ending where each segment starts (closed polylines)."""
+    out, start = [], 0
+    for c in curves:
+        n = len(c)
+        out.append(start + (np.arange(n) - 1) % n)
+        start += n
+    return np.concatenate(out).astype(np.int64)
+
+
+def polyline_distance(gu: np.ndarray, gv: np.ndarray, curves, radius: float) -> np.ndarray:
+    """Unsigned distance (mm) from the grid ``gu × gv`` to a set of closed polylines.
+
+    Exact (to rounding) at every pixel within ``radius`` mm of a curve; beyond, the distance to
+    some segment of the curves reached by propagation from the neighbours: at least ``radius``,
+    never below the exact value and within one pixel of it. ``gu``/``gv`` are uniform axes."""
+    gu = np.ascontiguousarray(gu, dtype=np.float64)
+    gv = np.ascontiguousarray(gv, dtype=np.float64)
+    ax, ay, bx, by = _segments(curves)
+    d2 = np.full((gu.size, gv.size), np.inf)
+    if ax.size == 0:
+        return d2
+    seg = np.full(d2.shape, -1, dtype=np.int64)
+    radius = float(max(radius, 0.0))
+    prev = _previous(curves)
+    _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg)
+    _far_field(gu, gv, ax, ay, prev, radius, d2, seg)
+    return np.sqrt(d2)
+
+
+def polygon_sdf(gu: np.ndarray, gv: np.ndarray, poly: np.ndarray, radius: float) -> np.ndarray:
+    """Signed distance (mm, negative inside) to the closed polygon ``poly`` (k, 2) on the grid
+    ``[i, j] = (gu[i], gv[j])`` (1-D uniform axes, mm).
+
+    Contract: exact (to rounding, the same point–segment formula as a brute-force loop) at every
+    pixel within ``radius`` mm of the polygon; beyond it, at least ``radius`` in magnitude and
+    within one pixel of the exact distance. Inside is the even-odd rule (crossing numbers along
+    each grid row), so self-touching or several-loop polygons are handled like ``MplPath``; the
+    sign of a pixel lying exactly on an edge is either. Degenerate (repeated) vertices and
+    collinear runs are allowed."""
+    poly = np.asarray(poly, dtype=np.float64)
+    d = polyline_distance(gu, gv, [poly], radius)
+    ax, ay, bx, by = _segments([poly])
+    inside = np.zeros(d.shape, dtype=np.bool_)
+    _even_odd(np.ascontiguousarray(gu, dtype=np.float64),
+              np.ascontiguousarray(gv, dtype=np.float64), ax, ay, bx, by, inside)  # fmt: skip
+    np.negative(d, out=d, where=inside)
+    return d
+
+
+# sections ------------------------------------------------------------------------------------
 def _convex_hull(points: np.ndarray) -> np.ndarray:
     """CCW convex hull vertices of 2-D points, (0, 2) when degenerate."""
     if len(points) < 3:
@@ -164,24 +509,23 @@ def pull_curve(curve: np.ndarray, target: np.ndarray, n_affected: int) -> np.nda
     return out
 
 
-# the module ------------------------------------------------------------------------------------
-def _layer_positions(cyl: Cylinder, frame: Frame, n_layers: int, guides, voxel: float):
+def _local_guides(cyl: Cylinder, frame: Frame, guides: GuidedFillParams, voxel: float):
+    """The guide curves in the local frame, padded (:func:`_padded`); an error if a point lies
+    outside the ROI cylinder."""
     length = cyl.length
-    ws = list(np.linspace(0.0, length, n_layers))
+    out = []
     for ci, curve in enumerate(guides.curves):
         q = frame.to_local(np.asarray(curve, dtype=np.float64))
         radial = np.hypot(q[:, 0], q[:, 1])
         bad = (q[:, 2] < -voxel) | (q[:, 2] > length + voxel) | (radial > cyl.radius + voxel)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            out = max(-q[k, 2], q[k, 2] - length, radial[k] - cyl.radius)
+            out_mm = max(-q[k, 2], q[k, 2] - length, radial[k] - cyl.radius)
             raise ParameterError(
-                f"guide curve {ci} point {k} lies {out:.1f} mm outside the ROI cylinder"
+                f"guide curve {ci} point {k} lies {out_mm:.1f} mm outside the ROI cylinder"
             )
-        ws.extend(np.clip(_padded(q, voxel)[:, 2], 0.0, length))
-    ws = np.sort(np.asarray(ws))
-    keep = np.concatenate([[True], np.diff(ws) > 1e-3 * voxel])  # drop near-duplicate planes
-    return ws[keep]
+        out.append(_padded(q, voxel))
+    return out
 
 
 def _padded(q: np.ndarray, voxel: float) -> np.ndarray:
@@ -201,31 +545,173 @@ def _section_grid(cyl: Cylinder, voxel: float, band: float) -> tuple[np.ndarray,
     return g, g.copy()
 
 
-def _bone_section(bone: LevelSet, frame, w, uu, vv, cyl_radius) -> np.ndarray:
-    pts = frame.to_world(np.stack([uu.ravel(), vv.ravel(), np.full(uu.size, w)], axis=1))
-    b = bone.sample(pts).reshape(uu.shape).astype(np.float64)
-    b = np.maximum(b, np.hypot(uu, vv) - cyl_radius)  # the ROI: bone ∩ disk
-    # Beyond the band the sampled field is clamped; extend it by a 2-D distance transform.
-    far = _edt_signed(b < 0, uu[1, 0] - uu[0, 0])
-    return np.where(np.abs(b) < bone.band - bone.voxel, b, far)
+@njit(cache=True, parallel=True)
+def _sample_plane(values, offset, voxel, cval, origin, rot, w, gu, gv, radius, out):
+    """``out[i, j]`` = max(trilinear bone value at local (gu[i], gv[j], w), disk distance);
+    ``cval`` outside the bone's box. Values are rounded to float32 like the bone's samples."""
+    nx, ny, nz = values.shape
+    for i in prange(gu.size):
+        u = gu[i]
+        for j in range(gv.size):
+            v = gv[j]
+            f = cval
+            x = (u * rot[0, 0] + v * rot[1, 0] + w * rot[2, 0] + origin[0]) / voxel - offset[0]
+            y = (u * rot[0, 1] + v * rot[1, 1] + w * rot[2, 1] + origin[1]) / voxel - offset[1]
+            z = (u * rot[0, 2] + v * rot[1, 2] + w * rot[2, 2] + origin[2]) / voxel - offset[2]
+            if 0.0 <= x <= nx - 1 and 0.0 <= y <= ny - 1 and 0.0 <= z <= nz - 1:
+                i0 = min(int(x), nx - 2)
+                j0 = min(int(y), ny - 2)
+                k0 = min(int(z), nz - 2)
+                fx, fy, fz = x - i0, y - j0, z - k0
+                c00 = values[i0, j0, k0] * (1 - fz) + values[i0, j0, k0 + 1] * fz
+                c01 = values[i0, j0 + 1, k0] * (1 - fz) + values[i0, j0 + 1, k0 + 1] * fz
+                c10 = values[i0 + 1, j0, k0] * (1 - fz) + values[i0 + 1, j0, k0 + 1] * fz
+                c11 = values[i0 + 1, j0 + 1, k0] * (1 - fz) + values[i0 + 1, j0 + 1, k0 + 1] * fz
+                c0 = c00 * (1 - fy) + c01 * fy
+                c1 = c10 * (1 - fy) + c11 * fy
+                f = np.float64(np.float32(c0 * (1 - fx) + c1 * fx))
+            out[i, j] = max(f, np.sqrt(u * u + v * v) - radius)
+
+
+def _bone_section(bone: LevelSet, frame: Frame, w: float, gu, gv, cyl_radius: float):
+    """The bone ∩ disk section at axial ``w`` as sampled (2-D, mm) and its closed contours."""
+    b = np.empty((gu.size, gv.size))
+    _sample_plane(bone.values, bone.offset.astype(np.float64), bone.voxel, bone.band,
+                  frame.origin, frame.matrix, float(w), gu, gv, float(cyl_radius), b)  # fmt: skip
+    return b, _contours(b, gu, gv)
+
+
+def bone_field(layer: Layer, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
+    """The layer's full 2-D signed distance to the bone section: the sampled values within
+    ``bone_exact_mm`` of the surface, the 2-D distance to the section's contours beyond (where
+    the sampled field is clamped). Only the convexity morph reads it, so it is computed then."""
+    b = layer.bone
+    if layer.bone_curves:
+        far = polyline_distance(gu, gv, layer.bone_curves, layer.bone_exact_mm + gu[1] - gu[0])
+        np.negative(far, out=far, where=b < 0)
+    else:
+        far = np.full(b.shape, _FAR)  # no section in this plane
+    return np.where(np.abs(b) < layer.bone_exact_mm, b, far)
+
+
+@njit(cache=True)
+def _support_jit(px, py, n):  # pragma: no cover - jitted
+    out = np.empty(n)
+    for m in range(n):
+        t = 2.0 * np.pi * m / n
+        c, s = np.cos(t), np.sin(t)
+        best = -np.inf
+        for k in range(px.size):
+            best = max(best, px[k] * c + py[k] * s)
+        out[m] = best
+    return out
+
+
+def _support(poly: np.ndarray) -> np.ndarray | None:
+    """Support function of a polygon at ``_N_SUPPORT`` directions (None when empty)."""
+    if len(poly) < 3:
+        return None
+    p = np.asarray(poly, dtype=np.float64)
+    return _support_jit(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), _N_SUPPORT)
+
+
+def _motion(sa: np.ndarray | None, sb: np.ndarray | None) -> float:
+    """Hausdorff distance (mm) between two convex polygons (filled) from their support
+    functions (:func:`_support`, None for an empty hull): the largest difference. It bounds
+    |H_a − H_b| everywhere, since the signed distance of a convex set is
+    sd(p) = max over unit n of (p·n − support(n)). 0 when either is empty."""
+    if sa is None or sb is None:
+        return 0.0
+    return float(np.abs(sa - sb).max())
+
+
+def _exact_radius(band: float, motion: float, h: float) -> float:
+    """Radius (mm) within which the 2-D fields are computed exactly.
+
+    The loft's value at a voxel between planes lo and hi is e = (1 − t)·f_lo + t·f_hi, clamped to
+    ±band; where |e| < band, |f_lo| < band + t·|f_lo − f_hi| ≤ band + motion, and the same for
+    f_hi, where ``motion`` bounds how far the contour moves between the planes. Bilinear reads
+    reach √2 pixels further; ``_MARGIN_PX`` pixels cover that and the sampling of the support
+    functions. Capped at ``_MAX_RADIUS_PX`` pixels past the band (beyond: within a pixel)."""
+    return band + min(motion + _MARGIN_PX * h, _MAX_RADIUS_PX * h)
+
+
+def _section(bone: LevelSet, frame: Frame, w: float, gu, gv, cyl_radius: float):
+    b, curves = _bone_section(bone, frame, w, gu, gv, cyl_radius)
+    poly = _convex_hull(np.vstack(curves)) if curves else np.zeros((0, 2))
+    return b, curves, poly
+
+
+def _hull_field(gu, gv, poly, radius):
+    if len(poly) < 3:
+        return np.full((gu.size, gv.size), _FAR)
+    return polygon_sdf(gu, gv, poly, radius)
 
 
 def compute_sections(
-    bone: LevelSet, cyl: Cylinder, n_layers: int, guides: GuidedFillParams | None = None
+    bone: LevelSet, cyl: Cylinder, n_layers: int
 ) -> tuple[list[Layer], Frame, np.ndarray, np.ndarray]:
-    """Per-plane bone sections and convex hulls (the part independent of convexity/guides)."""
-    guides = guides or GuidedFillParams()
+    """Bone sections and convex hulls on the ``n_layers`` base planes (independent of the
+    convexity and of the guide curves). Each hull field is exact within ``layer.exact_mm``:
+    the band plus the largest hull motion between adjacent planes (:func:`_exact_radius`)."""
     frame = cyl.frame()
     gu, gv = _section_grid(cyl, bone.voxel, bone.band)
-    uu, vv = np.meshgrid(gu, gv, indexing="ij")
-    layers = []
-    for w in _layer_positions(cyl, frame, n_layers, guides, bone.voxel):
-        b = _bone_section(bone, frame, w, uu, vv, cyl.radius)
-        pts = [c for c in _contours(b, gu, gv)]
-        poly = _convex_hull(np.vstack(pts)) if pts else np.zeros((0, 2))
-        hull = polygon_sdf(uu, vv, poly) if len(poly) >= 3 else np.full(uu.shape, _FAR)
-        layers.append(Layer(float(w), b, hull, poly))
+    ws = np.linspace(0.0, cyl.length, n_layers)
+    secs = [_section(bone, frame, w, gu, gv, cyl.radius) for w in ws]
+    sup = [_support(p) for _, _, p in secs]
+    motion = max((_motion(a, b) for a, b in zip(sup[:-1], sup[1:], strict=True)), default=0.0)
+    radius = _exact_radius(bone.band, motion, bone.voxel)
+    keep = bone.band - bone.voxel
+    layers = [
+        Layer(float(w), b, _hull_field(gu, gv, p, radius), p, exact_mm=radius, bone_curves=c,
+              bone_exact_mm=keep)
+        for w, (b, c, p) in zip(ws, secs, strict=True)
+    ]  # fmt: skip
     return layers, frame, gu, gv
+
+
+def _guide_positions(layers: list[Layer], curves, length: float, voxel: float) -> np.ndarray:
+    """Axial positions of the planes at guide vertices that no base plane already holds."""
+    if not curves:
+        return np.zeros(0)
+    ws = np.unique(np.concatenate([np.clip(q[:, 2], 0.0, length) for q in curves]))
+    ws = ws[np.concatenate([[True], np.diff(ws) > 1e-3 * voxel])]  # drop near-duplicates
+    base = np.array([la.w for la in layers])
+    near = np.abs(ws[:, None] - base[None, :]).min(axis=1) <= 1e-3 * voxel
+    return ws[~near]
+
+
+def add_guide_planes(
+    layers: list[Layer],
+    bone: LevelSet,
+    cyl: Cylinder,
+    frame: Frame,
+    gu: np.ndarray,
+    gv: np.ndarray,
+    guides: GuidedFillParams | None = None,
+) -> list[Layer]:
+    """The base layers plus a section at every guide-curve vertex (and the padded ends), sorted
+    by ``w``. The base layers are shared, not copied. Raises :class:`ParameterError` for a
+    guide point outside the ROI cylinder."""
+    guides = guides or GuidedFillParams()
+    curves = _local_guides(cyl, frame, guides, bone.voxel)
+    extra = _guide_positions(layers, curves, cyl.length, bone.voxel)
+    if extra.size == 0:
+        return list(layers)
+    base_w = np.array([la.w for la in layers])
+    base_r = max((la.exact_mm for la in layers), default=0.0)
+    new = []
+    for w in extra:
+        b, c, poly = _section(bone, frame, w, gu, gv, cyl.radius)
+        k = int(np.searchsorted(base_w, w))
+        nbrs = [layers[m].hull_polygon for m in (k - 1, k) if 0 <= m < len(layers)]
+        sp = _support(poly)
+        motion = max((_motion(sp, _support(q)) for q in nbrs), default=0.0)
+        radius = max(base_r, _exact_radius(bone.band, motion, bone.voxel))
+        hull = _hull_field(gu, gv, poly, radius)
+        new.append(Layer(float(w), b, hull, poly, exact_mm=radius, guide=True, bone_curves=c,
+                         bone_exact_mm=bone.band - bone.voxel))  # fmt: skip
+    return sorted([*layers, *new], key=lambda la: la.w)
 
 
 def apply_fill(
@@ -238,17 +724,24 @@ def apply_fill(
 ) -> None:
     """Set each layer's ``fill`` field from its hull, its bone section and the guide curves."""
     guides = guides or GuidedFillParams()
-    uu, vv = np.meshgrid(gu, gv, indexing="ij")
     h = gu[1] - gu[0]
     curves = [_padded(frame.to_local(np.asarray(c, dtype=np.float64)), h) for c in guides.curves]
     for layer in layers:
         if len(layer.hull_polygon) < 3:
-            layer.fill = np.full(uu.shape, _FAR)
+            layer.fill = np.full(layer.hull.shape, _FAR)
             continue
-        fill = (1.0 - convexity) * layer.hull + convexity * layer.bone
+        if convexity == 0.0:
+            fill = layer.hull
+        else:
+            fill = (1.0 - convexity) * layer.hull + convexity * bone_field(layer, gu, gv)
+        targets: list[np.ndarray] = []
         for q in curves:
-            for target in _plane_crossings(q, layer.w):
-                fill = _guide_layer(fill, uu, vv, gu, gv, target, guides)
+            for t in _plane_crossings(q, layer.w):
+                # a plane at a vertex meets both segments there: pull once
+                if not any(np.array_equal(t, o) for o in targets):
+                    targets.append(t)
+        for target in targets:
+            fill = _guide_layer(fill, gu, gv, target, guides, layer.exact_mm)
         layer.fill = fill
 
 
@@ -266,7 +759,7 @@ def _plane_crossings(q: np.ndarray, w: float) -> list[np.ndarray]:
     return out
 
 
-def _guide_layer(fill, uu, vv, gu, gv, target, guides: GuidedFillParams) -> np.ndarray:
+def _guide_layer(fill, gu, gv, target, guides: GuidedFillParams, radius: float) -> np.ndarray:
     curves = _contours(fill, gu, gv)
     if not curves:
         return fill
@@ -275,58 +768,217 @@ def _guide_layer(fill, uu, vv, gu, gv, target, guides: GuidedFillParams) -> np.n
     if 0 <= i < fill.shape[0] and 0 <= j < fill.shape[1] and fill[i, j] < -h:
         return fill  # already well inside
     near = min(curves, key=lambda c: float(np.min(np.linalg.norm(c - target, axis=1))))
-    curve = pull_curve(_resample_closed(near, guides.n_points), target, guides.n_affected)
-    return np.minimum(fill, polygon_sdf(uu, vv, curve))
+    curve = _resample_closed(near, guides.n_points)
+    pull = float(np.min(np.linalg.norm(curve - target, axis=1)))
+    curve = pull_curve(curve, target, guides.n_affected)
+    # the pulled contour moves up to ``pull`` further than the hull does between planes
+    return np.minimum(fill, polygon_sdf(gu, gv, curve, radius + pull))
+
+
+# loft ------------------------------------------------------------------------------------------
+#: the loft works in blocks of this many voxels a side, and bounds the layer fields per tile of
+#: this many pixels a side, to skip the blocks that are wholly ±band (most of the box)
+_BLOCK = 8
+_TILE = 4
+
+
+@njit(cache=True, parallel=True)
+def _tile_bounds(fills, tile):  # pragma: no cover - jitted
+    """Per layer and tile of ``tile``² bilinear cells: min and max of the pixels they read."""
+    nl, nu, nv = fills.shape
+    ntu = (nu - 2) // tile + 1
+    ntv = (nv - 2) // tile + 1
+    tmin = np.empty((nl, ntu, ntv))
+    tmax = np.empty((nl, ntu, ntv))
+    for layer in prange(nl):
+        for tu in range(ntu):
+            for tv in range(ntv):
+                lo, hi = np.inf, -np.inf
+                for iu in range(tu * tile, min((tu + 1) * tile, nu - 1) + 1):
+                    for iv in range(tv * tile, min((tv + 1) * tile, nv - 1) + 1):
+                        f = fills[layer, iu, iv]
+                        lo = min(lo, f)
+                        hi = max(hi, f)
+                tmin[layer, tu, tv] = lo
+                tmax[layer, tu, tv] = hi
+    return tmin, tmax
+
+
+@njit(cache=True, inline="always")
+def _layer_below(ws, wc, lo):  # pragma: no cover - jitted
+    """The last layer index ≤ wc, at most len(ws) − 2, searched from ``lo``."""
+    nl = ws.size
+    while lo < nl - 2 and ws[lo + 1] <= wc:
+        lo += 1
+    while lo > 0 and ws[lo] > wc:
+        lo -= 1
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh, length, radius, band, lo, full):
+    """The envelope at one voxel (world − origin = px, py, pz) and the layer index it used;
+    ``full`` False: the caller knows the layer fields are ≤ −band here (only the bound matters)."""
+    nl, nu, nv = fills.shape
+    u = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz
+    v = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz
+    w = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz
+    cap = max(-w, w - length)
+    cyl = np.sqrt(u * u + v * v) - radius
+    bound = max(cap, cyl)
+    if bound >= band:
+        return band, lo
+    if not full:
+        return min(max(bound, -band), band), lo
+    wc = min(max(w, ws[0]), ws[nl - 1])
+    lo = _layer_below(ws, wc, lo)
+    hi = lo + 1
+    t = (wc - ws[lo]) / (ws[hi] - ws[lo]) if ws[hi] > ws[lo] else 0.0
+    fu = (u - u0) / gh
+    fv = (v - v0) / gh
+    iu = min(max(int(np.floor(fu)), 0), nu - 2)
+    iv = min(max(int(np.floor(fv)), 0), nv - 2)
+    au = min(max(fu - iu, 0.0), 1.0)
+    av = min(max(fv - iv, 0.0), 1.0)
+    e = 0.0
+    for layer, wl in ((lo, 1.0 - t), (hi, t)):
+        if wl == 0.0:
+            continue
+        f00 = fills[layer, iu, iv]
+        f10 = fills[layer, iu + 1, iv]
+        f01 = fills[layer, iu, iv + 1]
+        f11 = fills[layer, iu + 1, iv + 1]
+        e += wl * ((1 - au) * ((1 - av) * f00 + av * f01) + au * ((1 - av) * f10 + av * f11))
+    e = max(e, bound)
+    return min(max(e, -band), band), lo
+
+
+@njit(cache=True, inline="always")
+def _classify(i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh,
+              length, radius, band, lo):  # fmt: skip  # pragma: no cover - jitted
+    """What the loft is on the voxel box [i0, i1) × [j0, j1) × [k0, k1): (value, full, lo) with
+    value the constant it is when it is one (else NaN), full False when only the cylinder and
+    caps matter there (every field value it can read is ≤ −band), lo a layer index near it.
+
+    The box's voxel centres map to a local box (centre ± extent); over it the caps and the
+    cylinder are bounded analytically and, between each pair of planes, e is linear in t and a
+    convex combination of the field values of the tiles the bilinear reads can touch."""
+    nl = ws.size
+    _, ntu, ntv = tmin.shape
+    pad = 1e-9 + 1e-9 * (abs(length) + radius)  # rounding of the local box
+    ca = (offset[0] + 0.5 * (i0 + i1 - 1)) * h - origin[0]
+    cb = (offset[1] + 0.5 * (j0 + j1 - 1)) * h - origin[1]
+    cc = (offset[2] + 0.5 * (k0 + k1 - 1)) * h - origin[2]
+    ea, eb, ec = 0.5 * h * (i1 - 1 - i0), 0.5 * h * (j1 - 1 - j0), 0.5 * h * (k1 - 1 - k0)
+    c0 = rot[0, 0] * ca + rot[0, 1] * cb + rot[0, 2] * cc
+    c1 = rot[1, 0] * ca + rot[1, 1] * cb + rot[1, 2] * cc
+    c2 = rot[2, 0] * ca + rot[2, 1] * cb + rot[2, 2] * cc
+    h0 = pad + abs(rot[0, 0]) * ea + abs(rot[0, 1]) * eb + abs(rot[0, 2]) * ec
+    h1 = pad + abs(rot[1, 0]) * ea + abs(rot[1, 1]) * eb + abs(rot[1, 2]) * ec
+    h2 = pad + abs(rot[2, 0]) * ea + abs(rot[2, 1]) * eb + abs(rot[2, 2]) * ec
+    umin, umax = c0 - h0, c0 + h0
+    vmin, vmax = c1 - h1, c1 + h1
+    wmin, wmax = c2 - h2, c2 + h2
+    cap_lo = max(-wmax, wmin - length)
+    cap_hi = max(max(-wmin, wmin - length), max(-wmax, wmax - length))
+    du = max(0.0, max(umin, -umax))
+    dv = max(0.0, max(vmin, -vmax))
+    cyl_lo = np.sqrt(du * du + dv * dv) - radius
+    cyl_hi = np.sqrt(max(umin * umin, umax * umax) + max(vmin * vmin, vmax * vmax)) - radius
+    if max(cap_lo, cyl_lo) >= band:
+        return band, True, lo
+    bound_hi = max(cap_hi, cyl_hi)
+    wa = min(max(wmin, ws[0]), ws[nl - 1])
+    wb = min(max(wmax, ws[0]), ws[nl - 1])
+    la = _layer_below(ws, wa, lo)
+    lb = _layer_below(ws, wb, la)
+    ia = min(max(int(np.floor((umin - u0) / gh)), 0), ntu * _TILE) // _TILE
+    ib = min(max(int(np.floor((umax - u0) / gh)), 0), ntu * _TILE) // _TILE
+    ja = min(max(int(np.floor((vmin - v0) / gh)), 0), ntv * _TILE) // _TILE
+    jb = min(max(int(np.floor((vmax - v0) / gh)), 0), ntv * _TILE) // _TILE
+    ia, ib = min(ia, ntu - 1), min(ib, ntu - 1)
+    ja, jb = min(ja, ntv - 1), min(jb, ntv - 1)
+    emin, emax = np.inf, -np.inf
+    for m in range(la, lb + 1):  # e is linear in t between planes m and m + 1
+        amin, amax, bmin, bmax = np.inf, -np.inf, np.inf, -np.inf
+        for tu in range(ia, ib + 1):
+            for tv in range(ja, jb + 1):
+                amin = min(amin, tmin[m, tu, tv])
+                amax = max(amax, tmax[m, tu, tv])
+                bmin = min(bmin, tmin[m + 1, tu, tv])
+                bmax = max(bmax, tmax[m + 1, tu, tv])
+        span = ws[m + 1] - ws[m]
+        ta = min(max((max(wa, ws[m]) - ws[m]) / span, 0.0), 1.0)
+        tb = min(max((min(wb, ws[m + 1]) - ws[m]) / span, 0.0), 1.0)
+        for tt in (ta, tb):
+            emin = min(emin, (1.0 - tt) * amin + tt * bmin)
+            emax = max(emax, (1.0 - tt) * amax + tt * bmax)
+    if emin >= band:
+        return band, True, la
+    if emax <= -band:
+        if bound_hi <= -band:
+            return -band, True, la
+        return np.nan, False, la
+    return np.nan, True, la
+
+
+@njit(cache=True, inline="always")
+def _loft_box(values, i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, fills, u0, v0, gh,
+              length, radius, band, lo, const, full):  # fmt: skip  # pragma: no cover - jitted
+    if not np.isnan(const):
+        for i in range(i0, i1):
+            for j in range(j0, j1):
+                for k in range(k0, k1):
+                    values[i, j, k] = const
+        return
+    for i in range(i0, i1):
+        px = (offset[0] + i) * h - origin[0]
+        for j in range(j0, j1):
+            py = (offset[1] + j) * h - origin[1]
+            lv = lo
+            for k in range(k0, k1):
+                pz = (offset[2] + k) * h - origin[2]
+                e, lv = _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh,
+                                    length, radius, band, lv, full)  # fmt: skip
+                values[i, j, k] = e
 
 
 @njit(cache=True, parallel=True)
 def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band):
-    """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder."""
+    """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder.
+
+    Per voxel: e = (1 − t)·bilinear(lo) + t·bilinear(hi), then max(e, caps, cylinder), clamped
+    to ±band. Blocks of ``_BLOCK``³ voxels (then their octants) that :func:`_classify` proves
+    constant (outside the cylinder, or every field value they can read ≥ band, or ≤ −band away
+    from the cylinder) are filled without visiting the fields; the rest voxel by voxel, with
+    the same arithmetic as a plain per-voxel loop."""
     nx, ny, nz = values.shape
-    nl, nu, nv = fills.shape
-    for i in prange(nx):
-        px = (offset[0] + i) * h - origin[0]
-        for j in range(ny):
-            py = (offset[1] + j) * h - origin[1]
-            for k in range(nz):
-                pz = (offset[2] + k) * h - origin[2]
-                u = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz
-                v = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz
-                w = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz
-                cap = max(-w, w - length)
-                cyl = np.sqrt(u * u + v * v) - radius
-                bound = max(cap, cyl)
-                if bound >= band:
-                    values[i, j, k] = band
-                    continue
-                wc = min(max(w, ws[0]), ws[nl - 1])
-                lo, hi = 0, nl - 1  # binary search for the bracketing layers
-                while hi - lo > 1:
-                    mid = (lo + hi) // 2
-                    if ws[mid] <= wc:
-                        lo = mid
-                    else:
-                        hi = mid
-                t = (wc - ws[lo]) / (ws[hi] - ws[lo]) if ws[hi] > ws[lo] else 0.0
-                fu = (u - u0) / gh
-                fv = (v - v0) / gh
-                iu = min(max(int(np.floor(fu)), 0), nu - 2)
-                iv = min(max(int(np.floor(fv)), 0), nv - 2)
-                au = min(max(fu - iu, 0.0), 1.0)
-                av = min(max(fv - iv, 0.0), 1.0)
-                e = 0.0
-                for layer, wl in ((lo, 1.0 - t), (hi, t)):
-                    if wl == 0.0:
-                        continue
-                    f00 = fills[layer, iu, iv]
-                    f10 = fills[layer, iu + 1, iv]
-                    f01 = fills[layer, iu, iv + 1]
-                    f11 = fills[layer, iu + 1, iv + 1]
-                    e += wl * (
-                        (1 - au) * ((1 - av) * f00 + av * f01) + au * ((1 - av) * f10 + av * f11)
-                    )
-                e = max(e, bound)
-                values[i, j, k] = min(max(e, -band), band)
+    tmin, tmax = _tile_bounds(fills, _TILE)
+    B = _BLOCK
+    S = B // 2
+    nbx, nby, nbz = (nx + B - 1) // B, (ny + B - 1) // B, (nz + B - 1) // B
+    for bij in prange(nbx * nby):
+        bi, bj = bij // nby, bij % nby
+        i0, i1 = bi * B, min(bi * B + B, nx)
+        j0, j1 = bj * B, min(bj * B + B, ny)
+        lo = 0
+        for bk in range(nbz):
+            k0, k1 = bk * B, min(bk * B + B, nz)
+            const, full, lo = _classify(i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws,
+                                        tmin, tmax, u0, v0, gh, length, radius, band, lo)  # fmt: skip
+            if not (np.isnan(const) and full):
+                _loft_box(values, i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, fills,
+                          u0, v0, gh, length, radius, band, lo, const, full)  # fmt: skip
+                continue
+            for si in range(i0, i1, S):  # a mixed block: its octants one by one
+                for sj in range(j0, j1, S):
+                    for sk in range(k0, k1, S):
+                        si1, sj1, sk1 = min(si + S, i1), min(sj + S, j1), min(sk + S, k1)
+                        c2, f2, l2 = _classify(si, si1, sj, sj1, sk, sk1, offset, h, origin,
+                                               rot, ws, tmin, tmax, u0, v0, gh, length,
+                                               radius, band, lo)  # fmt: skip
+                        _loft_box(values, si, si1, sj, sj1, sk, sk1, offset, h, origin, rot,
+                                  ws, fills, u0, v0, gh, length, radius, band, l2, c2, f2)  # fmt: skip
 
 
 def loft(layers: list[Layer], frame: Frame, gu, gv, cyl: Cylinder, voxel: float, band: float):
@@ -336,7 +988,9 @@ def loft(layers: list[Layer], frame: Frame, gu, gv, cyl: Cylinder, voxel: float,
     check_grid_memory(shape, "cavity envelope")
     values = np.empty(shape, dtype=DTYPE)
     ws = np.array([layer.w for layer in layers])
-    fills = np.stack([np.minimum(layer.fill, _FAR) for layer in layers]).astype(np.float64)
+    fills = np.empty((len(layers), gu.size, gv.size))
+    for m, layer in enumerate(layers):
+        np.minimum(layer.fill, _FAR, out=fills[m])
     _loft(
         values, offset, voxel, frame.origin, frame.matrix, ws, fills,
         gu[0], gv[0], gu[1] - gu[0], cyl.length, cyl.radius, band,
@@ -360,9 +1014,13 @@ def cavity_fill(
     guides : optional guide curves (guided fill).
     """
     params = params or CavityFillParams()
-    layers, frame, gu, gv = compute_sections(bone, cyl, params.n_layers, guides)
+    frame = cyl.frame()
+    _local_guides(cyl, frame, guides or GuidedFillParams(), bone.voxel)  # reject bad guides first
+    base, frame, gu, gv = compute_sections(bone, cyl, params.n_layers)
+    layers = add_guide_planes(base, bone, cyl, frame, gu, gv, guides)
     if not any(len(layer.hull_polygon) >= 3 for layer in layers):
         raise ParameterError("no cutting plane of the ROI cylinder meets the bone")
+    layers = [replace(la) for la in layers]
     apply_fill(layers, gu, gv, frame, params.convexity, guides)
     env = loft(layers, frame, gu, gv, cyl, bone.voxel, bone.band)
     return Envelope(env, layers, frame, gu, gv)

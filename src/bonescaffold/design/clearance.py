@@ -12,19 +12,24 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..kernel.filter import rebuild
-from ..kernel.levelset import LevelSet
+from ..kernel.levelset import LevelSet, resize
 
 DEFAULT_CLEARANCE_MM = -0.1
 
 
-def apply_clearance(solid: LevelSet, clearance_mm: float = DEFAULT_CLEARANCE_MM) -> LevelSet:
-    """The solid offset by ``clearance_mm`` (mm; < 0 shrinks), exact to the sampling."""
+def apply_clearance(
+    solid: LevelSet, clearance_mm: float = DEFAULT_CLEARANCE_MM, box=None
+) -> LevelSet:
+    """The solid offset by ``clearance_mm`` (mm; < 0 shrinks), exact to the sampling.
+
+    ``box``: (offset, shape) to compute on (see :func:`~bonescaffold.kernel.filter.rebuild`).
+    """
     c = float(clearance_mm)
     if not np.isfinite(c) or abs(c) > 2.0:
         raise ParameterError(f"clearance must be within ±2 mm, got {clearance_mm!r}")
     if c == 0:
-        return solid
+        return solid if box is None else resize(solid, *box)
     # one rebuild wide enough that the shifted field is still exact within solid.band
-    exact = rebuild(solid, band=solid.band + abs(c))
+    exact = rebuild(solid, band=solid.band + abs(c), box=box)
     # (the rebuild grew the box by |c|, room enough for a dilation too)
     return exact.with_values(exact.values - np.float32(c), band=solid.band)

@@ -85,10 +85,6 @@ def _fused_on(body: LevelSet, plates: list[LevelSet], crop: Box, box: Box) -> Le
     return resize(fused, box[0], tuple(int(x) for x in box[1] - box[0]))
 
 
-def _clear(fused: LevelSet, clearance_mm: float) -> LevelSet:
-    return apply_clearance(fused, clearance_mm)
-
-
 def finish_body(
     body: LevelSet,
     flanges: list[Flange],
@@ -114,7 +110,7 @@ def finish_body(
     crop = _crop_box(body, body_box, plates)
     if not same_base:
         fused = _fused_on(body, plates, crop, crop)
-        cleared = _clear(fused, clearance_mm)
+        cleared = apply_clearance(fused, clearance_mm)
         small, _ = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
         solid = cleared.copy()
         solid.values[small] = np.float32(solid.band)
@@ -159,8 +155,8 @@ def _patch(prev, body, flanges, plates, crop, region, body_box) -> FinishedBody:
             prev.min_fragment_mm3,
         )  # fmt: skip
     src = (r_lo - reach, r_hi + reach)
-    local = _clear(_fused_on(body, plates, crop, src), prev.clearance_mm)
-    win = resize(local, r_lo, tuple(int(x) for x in r_hi - r_lo))
+    r_shape = tuple(int(x) for x in r_hi - r_lo)
+    win = apply_clearance(_fused_on(body, plates, crop, src), prev.clearance_mm, (r_lo, r_shape))
     sl = tuple(
         slice(int(a - o), int(b - o)) for a, b, o in zip(r_lo, r_hi, out_box[0], strict=True)
     )

@@ -37,6 +37,8 @@ from .frame import rotate
 MAX_PLACEMENT_DISTANCE = 25.0
 #: spacing (mm) of the coarse search grid when projecting a line
 COARSE_MM = 1.0
+#: length (mm) of the capsules that make up a plate's footprint
+TUBE_STEP_MM = 1.0
 
 
 class FlangeParams(BaseModel):
@@ -245,9 +247,13 @@ def build_flange(
     """
     t = params.thickness
     proj = project_line(support, params.line)
-    s = np.linspace(0.0, 1.0, len(proj))
+    # the footprint: capsules along the projected line, ~TUBE_STEP_MM long (a capsule per
+    # voxel would rasterise the same samples a dozen times over)
+    k = max(1, int(round(TUBE_STEP_MM / support.voxel)))
+    idx = np.unique(np.r_[np.arange(0, len(proj), k), len(proj) - 1])
+    s = np.linspace(0.0, 1.0, len(proj))[idx]
     widths = params.width_at(0.5 * (s[:-1] + s[1:]))
-    segs = np.stack([proj[:-1], proj[1:]], axis=1)
+    segs = np.stack([proj[idx][:-1], proj[idx][1:]], axis=1)
     tube = fields.capsules(segs, 0.5 * widths, support.voxel, band=support.band)
     # the plate lies inside the tube; the surface it measures its height to may lie beyond
     pad = int(np.ceil((t + support.band) / tube.voxel)) + 1

@@ -94,16 +94,15 @@ def split_bodies(
     """Split the envelope into bodies ``a`` (approach ``d_a``) and ``b`` (``d_b``); see module."""
     dirs = {"a": np.asarray(d_a, float), "b": np.asarray(d_b, float)}
     sh = shadows or {k: shadow(bone, d, envelope) for k, d in dirs.items()}
+    envelope = composite.crop_to_inside(envelope)  # every grid below lives on this box
     reach = {k: composite.difference(envelope, sh[k]) for k in dirs}
-    side = {
-        "a": fields.halfspace(plane.point, -plane.normal, like=envelope),
-        "b": fields.halfspace(plane.point, plane.normal, like=envelope),
-    }
     vol = {k: measure.voxel_volume(reach[k]) for k in dirs}
     first = "a" if vol["a"] >= vol["b"] else "b"
     later = "b" if first == "a" else "a"
+    towards = plane.normal if first == "b" else -plane.normal  # the half-space's outside
+    side_first = fields.halfspace(plane.point, towards, like=envelope)
     f0 = composite.union(
-        composite.intersection(reach[first], side[first]),
+        composite.intersection(reach[first], side_first),
         composite.difference(reach[first], reach[later]),
     )
     # F0 is a max/min of fields: off its surface its small positive values are only lower

@@ -2,7 +2,10 @@
 
 JSON schema (per body under ``bodies``): ``volume_mm3``, ``porosity``, ``pore_diameter_mm``
 {mean, median, p10, p90, histogram}, ``inscribed_diameter_mm`` (same keys),
-``interconnectivity``, ``closed_pores``, ``specific_surface_mm-1``, ``min_thickness_mm``,
+``interconnectivity``, ``closed_pores``, ``specific_surface_mm-1``, ``min_thickness_mm``
+(1st percentile, more than one median thickness inside the scaffold),
+``min_thickness_at_surface_mm`` (the same with the wedges at its cut surface),
+``median_thickness_mm``,
 ``insertion_max_overlap_mm3``, ``printability`` (the checker's keys), ``triangles``,
 ``edge_length_mm``; top level: ``order``, ``timings_s`` (per stage), ``warnings``.
 """

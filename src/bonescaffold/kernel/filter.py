@@ -20,13 +20,19 @@ def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int
     return ls.offset - pad, tuple(int(s + 2 * pad) for s in ls.shape)  # type: ignore[return-value]
 
 
-def rebuild(ls: LevelSet, band: float | None = None) -> LevelSet:
+def rebuild(
+    ls: LevelSet,
+    band: float | None = None,
+    box: tuple[np.ndarray, tuple[int, int, int]] | None = None,
+) -> LevelSet:
     """Exact signed distance (mm, negative inside) to the zero level of ``ls`` within ``band``.
 
     Parameters
     ----------
     ls : any field whose zero level is the surface and whose sign is right.
     band : new half-width in mm (default: keep ``ls.band``). The box grows by the extra band.
+    box : (offset, shape) to compute on instead (the whole surface of ``ls`` is still used,
+        so the values equal those of the full rebuild there: used to patch a region).
     """
     from .mesh_to_volume import unsigned_distance
     from .volume_to_mesh import levelset_to_mesh
@@ -34,7 +40,7 @@ def rebuild(ls: LevelSet, band: float | None = None) -> LevelSet:
     new_band = ls.band if band is None else float(band)
     if not new_band > 0:
         raise ParameterError(f"band must be positive, got {band}")
-    offset, shape = _grown_box(ls, new_band - ls.band)
+    offset, shape = _grown_box(ls, new_band - ls.band) if box is None else box
     check_grid_memory(shape)
     if ls.is_empty:
         return LevelSet.empty(offset, shape, ls.voxel, new_band)

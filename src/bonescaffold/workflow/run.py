@@ -17,6 +17,7 @@ import numpy as np
 from .. import __version__
 from ..atomic import write_text_atomic
 from ..errors import BonescaffoldError
+from ..runtime import tune_allocation
 from .graph import Graph
 from .recipe import Recipe, sha256_file, write_recipe
 from .stages import build_stages
@@ -63,6 +64,7 @@ class Workflow:
     graph: Graph = field(init=False)
 
     def __post_init__(self) -> None:
+        tune_allocation()  # the workflow allocates hundreds of large grids
         self.recipe = resolve_input(self.recipe)
         self.graph = Graph(build_stages(self.recipe), self.recipe, self.cache_dir)
 
@@ -172,12 +174,14 @@ def _report_doc(wf, bodies, ins, named, reports, evaluation) -> dict:
                 closed_pore_volume_mm3=ev["closed_pore_volume_mm3"],
                 **{"specific_surface_mm-1": ev["specific_surface_mm-1"]},
                 min_thickness_mm=ev["min_thickness_mm"],
+                min_thickness_at_surface_mm=ev["min_thickness_at_surface_mm"],
                 median_thickness_mm=ev["median_thickness_mm"],
             )
             if ev["min_thickness_mm"] < r.evaluation.nozzle_mm:
                 warn.append(
                     f"body {name}: thinnest strut/wall {ev['min_thickness_mm']:.2f} mm (1st "
-                    f"percentile) is below the {r.evaluation.nozzle_mm} mm nozzle"
+                    f"percentile, inside the scaffold) is below the {r.evaluation.nozzle_mm} mm "
+                    "nozzle"
                 )
         out[name] = b
     timings = {k: round(v, 3) for k, v in wf.graph.timings.items()}

@@ -8,7 +8,7 @@ insertion; nothing before).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -83,16 +83,19 @@ def roi_stage(p: dict, bone: LevelSet) -> LevelSet:
 
 
 def sections_stage(p: dict, bone: LevelSet):
-    guides = cavity_fill.GuidedFillParams(**p["guided"])
-    return cavity_fill.compute_sections(bone, Cylinder(**p["roi"]), p["n_layers"], guides)
+    """The base planes' bone sections and hulls: independent of the guide curves, so a guide
+    edit does not re-run it."""
+    return cavity_fill.compute_sections(bone, Cylinder(**p["roi"]), p["n_layers"])
 
 
-def envelope_stage(p: dict, sections) -> LevelSet:
+def envelope_stage(p: dict, sections, bone: LevelSet) -> LevelSet:
+    """Planes at the guide vertices (few, cheap), the fill and the loft."""
     layers, frame, gu, gv = sections
-    layers = [cavity_fill.Layer(la.w, la.bone, la.hull, la.hull_polygon) for la in layers]
-    guides = cavity_fill.GuidedFillParams(**p["guided"])
-    cavity_fill.apply_fill(layers, gu, gv, frame, p["convexity"], guides)
     cyl = Cylinder(**p["roi"])
+    guides = cavity_fill.GuidedFillParams(**p["guided"])
+    layers = cavity_fill.add_guide_planes(layers, bone, cyl, frame, gu, gv, guides)
+    layers = [replace(la, fill=None) for la in layers]  # never touch the cached sections
+    cavity_fill.apply_fill(layers, gu, gv, frame, p["convexity"], guides)
     return cavity_fill.loft(layers, frame, gu, gv, cyl, p["voxel"], p["band"])
 
 
@@ -157,8 +160,13 @@ def mesh_roi_stage(p: dict, bone: LevelSet):
     return _mesh(bone, p)
 
 
-def mesh_solids_stage(p: dict, solids: Solids) -> dict:
-    return {name: _mesh(ls, p) for name, ls in solids.solids.items()}
+def mesh_solid_stage(p: dict, finished: FinishedBody):
+    return _mesh(finished.solid, p)
+
+
+def collect_stage(p: dict, *results) -> dict:
+    """The per-body results of one kind as a dict by body name."""
+    return dict(zip(p["bodies"], results, strict=True))
 
 
 def insertion_stage(p: dict, bone: LevelSet, bodies: Bodies, solids: Solids) -> dict:
@@ -175,19 +183,14 @@ def insertion_stage(p: dict, bone: LevelSet, bodies: Bodies, solids: Solids) -> 
     return out
 
 
-def porous_stage(p: dict, solids: Solids, bone: LevelSet):
+def porous_stage(p: dict, finished: FinishedBody, bone: LevelSet):
     from ..porous.api import PorousParams, make_porous
     from ..porous.common import LatticeFrame
 
     cyl = Cylinder(**p["roi"])
     frame = LatticeFrame.aligned(cyl.axis, origin=np.asarray(cyl.p0))
-    body = p["body"]
     return make_porous(
-        solids.solids[body],
-        PorousParams(**p["porous"]),
-        solids.flange_regions[body],
-        frame=frame,
-        bone=bone,
+        finished.solid, PorousParams(**p["porous"]), finished.region, frame=frame, bone=bone
     )
 
 
@@ -195,38 +198,38 @@ def porous_mesh_stage(p: dict, result):
     return _mesh(result.levelset, p)
 
 
-def evaluation_stage(p: dict, solids: Solids, solid_meshes: dict, *porous) -> dict:
-    """Per porous body: porosity (level sets and meshes), pores, interconnectivity, thickness."""
+def evaluation_stage(p: dict, finished: FinishedBody, solid_mesh, res, mesh) -> dict:
+    """One porous body: porosity (level sets and meshes), pores, interconnectivity, thickness."""
     from ..evaluate import pores as pm
     from ..kernel.measure import voxel_volume
 
-    out = {}
-    for name, res, mesh in zip(p["bodies"], porous[0::2], porous[1::2], strict=True):
-        solid = solids.solids[name]
-        region = solids.flange_regions[name]
-        v_flange = voxel_volume(region) if region is not None else 0.0
-        v_solid_mesh = solid_meshes[name].volume
-        poro_mesh = (v_solid_mesh - mesh.volume) / (v_solid_mesh - v_flange)
-        cell_of = _pore_cells(res.params, solid, p)
-        stats = pm.pore_sizes(solid, res.levelset, cell_of, region,
-                              min_volume_voxels=p["min_pore_voxels"])  # fmt: skip
-        inter, closed_vol, closed_n = pm.interconnectivity(solid, res.levelset, region)
-        t_low, t_med = pm.local_thickness_mm(res.levelset)
-        out[name] = {
-            "architecture": res.params.architecture,
-            "porosity": res.porosity,
-            "porosity_mesh": poro_mesh,
-            "size_mm": res.size_mm,
-            "dropped_fragments": res.dropped_fragments,
-            "pores": stats,
-            "interconnectivity": inter,
-            "closed_pore_volume_mm3": closed_vol,
-            "closed_pores": closed_n,
-            "specific_surface_mm-1": mesh.area / mesh.volume,
-            "min_thickness_mm": t_low,
-            "median_thickness_mm": t_med,
-        }
-    return out
+    solid, region = finished.solid, finished.region
+    v_flange = voxel_volume(region) if region is not None else 0.0
+    v_solid_mesh = solid_mesh.volume
+    poro_mesh = (v_solid_mesh - mesh.volume) / (v_solid_mesh - v_flange)
+    cell_of = _pore_cells(res.params, solid, p)
+    stats = pm.pore_sizes(solid, res.levelset, cell_of, region,
+                          min_volume_voxels=p["min_pore_voxels"])  # fmt: skip
+    inter, closed_vol, closed_n = pm.interconnectivity(solid, res.levelset, region)
+    t_all, t_med = pm.local_thickness_mm(res.levelset)
+    # the interior: one median strut/wall away from the cut surface, where the pattern meets
+    # the scaffold's boundary at glancing angles and leaves thin wedges by construction
+    t_low, _ = pm.local_thickness_mm(res.levelset, within=solid, depth_mm=t_med)
+    return {
+        "architecture": res.params.architecture,
+        "porosity": res.porosity,
+        "porosity_mesh": poro_mesh,
+        "size_mm": res.size_mm,
+        "dropped_fragments": res.dropped_fragments,
+        "pores": stats,
+        "interconnectivity": inter,
+        "closed_pore_volume_mm3": closed_vol,
+        "closed_pores": closed_n,
+        "specific_surface_mm-1": mesh.area / mesh.volume,
+        "min_thickness_mm": t_low,
+        "min_thickness_at_surface_mm": t_all,
+        "median_thickness_mm": t_med,
+    }
 
 
 def _pore_cells(params, solid: LevelSet, p: dict):
@@ -297,16 +300,12 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
         Stage(
             "sections",
             ("bone",),
-            lambda r: {
-                **_geo(r),
-                "n_layers": r.cavity.n_layers,
-                "guided": r.guided.model_dump(mode="json"),
-            },
+            lambda r: {**_geo(r), "n_layers": r.cavity.n_layers},
             sections_stage,
         ),
         Stage(
             "envelope",
-            ("sections",),
+            ("sections", "bone"),
             lambda r: {
                 **_geo(r),
                 "convexity": r.cavity.convexity,
@@ -365,7 +364,16 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
             solids_stage,
         ),
         Stage("bone_out_mesh", ("bone",), lambda r: _export(r), mesh_roi_stage),
-        Stage("solid_meshes", ("solids",), lambda r: _export(r), mesh_solids_stage),
+        *(
+            Stage(f"solid_mesh_{b}", (f"solid_{b}",), lambda r: _export(r), mesh_solid_stage)
+            for b in bodies
+        ),
+        Stage(
+            "solid_meshes",
+            tuple(f"solid_mesh_{b}" for b in bodies),
+            lambda r: {"bodies": list(r.bodies)},
+            collect_stage,
+        ),
         Stage(
             "insertion",
             ("bone", "bodies", "solids"),
@@ -378,7 +386,7 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
         stages += [
             Stage(
                 f"porous_{name}",
-                ("solids", "bone"),
+                (f"solid_{name}", "bone"),
                 lambda r, name=name: {
                     **_geo(r),
                     "body": name,
@@ -387,19 +395,20 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 porous_stage,
             ),
             Stage(f"porous_mesh_{name}", (f"porous_{name}",), _export, porous_mesh_stage),
+            Stage(
+                f"evaluation_{name}",
+                (f"solid_{name}", f"solid_mesh_{name}", f"porous_{name}", f"porous_mesh_{name}"),
+                lambda r: {**_geo(r), "min_pore_voxels": r.evaluation.min_pore_voxels},
+                evaluation_stage,
+            ),
         ]
     if porous_bodies:
-        deps = [d for b in porous_bodies for d in (f"porous_{b}", f"porous_mesh_{b}")]
         stages.append(
             Stage(
                 "evaluation",
-                ("solids", "solid_meshes", *deps),
-                lambda r: {
-                    **_geo(r),
-                    "bodies": [b for b in r.bodies if b in r.porous],
-                    "min_pore_voxels": r.evaluation.min_pore_voxels,
-                },
-                evaluation_stage,
+                tuple(f"evaluation_{b}" for b in porous_bodies),
+                lambda r: {"bodies": [b for b in r.bodies if b in r.porous]},
+                collect_stage,
             )
         )
     return {s.name: s for s in stages}
