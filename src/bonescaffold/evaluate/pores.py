@@ -26,6 +26,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import ParameterError
+from ..kernel.components import face_neighbour
 from ..kernel.levelset import LevelSet
 
 
@@ -230,19 +231,7 @@ def _open_components(labels, n, solid, porous, pores):  # pragma: no cover - jit
                 if is_open[lab]:
                     continue
                 for d in range(6):
-                    a, b, c = i, j, k
-                    if d == 0:
-                        a -= 1
-                    elif d == 1:
-                        a += 1
-                    elif d == 2:
-                        b -= 1
-                    elif d == 3:
-                        b += 1
-                    elif d == 4:
-                        c -= 1
-                    else:
-                        c += 1
+                    a, b, c = face_neighbour(i, j, k, d)
                     if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
                         is_open[lab] = True  # beyond the box: outside the solid, open
                         break

@@ -18,6 +18,22 @@ from .levelset import LevelSet
 _UNSEEN, _LARGE, _SMALL = 0, 1, 2
 
 
+@njit(cache=True, inline="always")
+def face_neighbour(i, j, k, d):  # pragma: no cover - jitted
+    """The ``d``-th (0..5: −x, +x, −y, +y, −z, +z) face neighbour of sample (i, j, k)."""
+    if d == 0:
+        return i - 1, j, k
+    if d == 1:
+        return i + 1, j, k
+    if d == 2:
+        return i, j - 1, k
+    if d == 3:
+        return i, j + 1, k
+    if d == 4:
+        return i, j, k - 1
+    return i, j, k + 1
+
+
 @njit(cache=True)
 def _small_components(inside, n_min, lo, hi, state):  # pragma: no cover - jitted
     nx, ny, nz = inside.shape
@@ -37,19 +53,7 @@ def _small_components(inside, n_min, lo, hi, state):  # pragma: no cover - jitte
                     a, b, c = queue[head, 0], queue[head, 1], queue[head, 2]
                     head += 1
                     for d in range(6):
-                        x, y, z = a, b, c
-                        if d == 0:
-                            x -= 1
-                        elif d == 1:
-                            x += 1
-                        elif d == 2:
-                            y -= 1
-                        elif d == 3:
-                            y += 1
-                        elif d == 4:
-                            z -= 1
-                        else:
-                            z += 1
+                        x, y, z = face_neighbour(a, b, c, d)
                         if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
                             continue
                         if not inside[x, y, z]:

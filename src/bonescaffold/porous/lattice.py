@@ -54,6 +54,7 @@ from scipy import ndimage
 
 from ..errors import ParameterError
 from ..kernel import composite
+from ..kernel.components import face_neighbour
 from ..kernel.fields import capsules
 from ..kernel.levelset import LevelSet, check_grid_memory
 from .common import LatticeFrame
@@ -881,19 +882,7 @@ def _fill_enclosed(values, solid, floor):  # pragma: no cover - jitted
         j = (q // nz) % ny
         i = q // (ny * nz)
         for d in range(6):
-            a, b, c = i, j, k
-            if d == 0:
-                a -= 1
-            elif d == 1:
-                a += 1
-            elif d == 2:
-                b -= 1
-            elif d == 3:
-                b += 1
-            elif d == 4:
-                c -= 1
-            else:
-                c += 1
+            a, b, c = face_neighbour(i, j, k, d)
             if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and not reached[a, b, c]:
                 if values[a, b, c] >= 0 and solid[a, b, c] < 0:
                     reached[a, b, c] = True
