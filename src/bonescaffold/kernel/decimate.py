@@ -59,6 +59,7 @@ import numba as nb
 import numpy as np
 
 from .levelset import LevelSet
+from .sampling import trilinear
 
 #: a collapse may not turn a surviving face's normal by more than this (degrees)
 MAX_TURN_DEG = 60.0
@@ -182,28 +183,6 @@ def _qcost(q, x, y, z):
         + 2 * q[8] * z
         + q[9]
     )
-
-
-@nb.njit(cache=True, error_model="numpy", inline="always")
-def _sample(values, off, h, band, px, py, pz):
-    """Trilinear level-set value at world point p (mm); +band outside the box."""
-    nx, ny, nz = values.shape
-    x = px / h - off[0]
-    y = py / h - off[1]
-    z = pz / h - off[2]
-    i = int(math.floor(x))
-    j = int(math.floor(y))
-    k = int(math.floor(z))
-    if i < 0 or j < 0 or k < 0 or i + 1 >= nx or j + 1 >= ny or k + 1 >= nz:
-        return band
-    fx, fy, fz = x - i, y - j, z - k
-    c00 = values[i, j, k] * (1 - fx) + values[i + 1, j, k] * fx
-    c01 = values[i, j, k + 1] * (1 - fx) + values[i + 1, j, k + 1] * fx
-    c10 = values[i, j + 1, k] * (1 - fx) + values[i + 1, j + 1, k] * fx
-    c11 = values[i, j + 1, k + 1] * (1 - fx) + values[i + 1, j + 1, k + 1] * fx
-    c0 = c00 * (1 - fy) + c10 * fy
-    c1 = c01 * (1 - fy) + c11 * fy
-    return c0 * (1 - fz) + c1 * fz
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -498,7 +477,7 @@ def _geometry_ok(u, v, x, y, z, star, nstar, ru, nru, rv, nrv, pos, F, guard, q_
         pts[1 + s, 2] = 0.5 * (pos[w, 2] + z)
     # distances (the level set is the expensive part: cache misses)
     for k in range(npts):
-        val[k] = abs(_sample(values, off, h, band, pts[k, 0], pts[k, 1], pts[k, 2]) - iso)
+        val[k] = abs(trilinear(values, off, h, band, pts[k, 0], pts[k, 1], pts[k, 2]) - iso)
         if val[k] > tol:
             return False
     # normals against the level-set gradient: the vertex and every new face centroid
@@ -651,10 +630,10 @@ def _face_err(values, off, h, band, iso, pos, a, b, c):
     gx = (pos[a, 0] + pos[b, 0] + pos[c, 0]) / 3.0
     gy = (pos[a, 1] + pos[b, 1] + pos[c, 1]) / 3.0
     gz = (pos[a, 2] + pos[b, 2] + pos[c, 2]) / 3.0
-    e = abs(_sample(values, off, h, band, gx, gy, gz) - iso)
+    e = abs(trilinear(values, off, h, band, gx, gy, gz) - iso)
     for x0, x1 in ((a, b), (b, c), (c, a)):
         mx, my, mz = _mid(pos, x0, x1)
-        e = max(e, abs(_sample(values, off, h, band, mx, my, mz) - iso))
+        e = max(e, abs(trilinear(values, off, h, band, mx, my, mz) - iso))
     return e
 
 

@@ -47,6 +47,17 @@ class LatticeFrame:
         )
 
 
+def frame_arrays(frame: LatticeFrame | None) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), rotation (3, 3)) of a pattern frame, validated; world axes for None."""
+    if frame is None:
+        return np.zeros(3), np.eye(3)
+    o = np.asarray(frame.origin, dtype=np.float64).reshape(3)
+    r = np.asarray(frame.rotation, dtype=np.float64).reshape(3, 3)
+    if not (np.all(np.isfinite(o)) and np.allclose(r @ r.T, np.eye(3), atol=1e-6)):
+        raise ParameterError("the lattice frame needs a finite origin and an orthonormal rotation")
+    return o, r
+
+
 def confine(pattern: LevelSet, solid: LevelSet) -> LevelSet:
     """pattern ∩ solid on the solid's box."""
     return composite.intersection(resize(pattern, solid.offset, solid.shape), solid)

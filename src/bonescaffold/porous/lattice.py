@@ -57,7 +57,8 @@ from ..kernel import composite
 from ..kernel.components import face_neighbour
 from ..kernel.fields import capsules
 from ..kernel.levelset import LevelSet, check_grid_memory
-from .common import LatticeFrame
+from ..kernel.sampling import trilinear
+from .common import LatticeFrame, frame_arrays
 
 #: the unit cells of :func:`strut_lattice`
 UNIT_CELLS = ("simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin")
@@ -220,33 +221,12 @@ def _tile(cell: str, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # sampling the solid (Numba)
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _tri(values, off, h, band, x, y, z):  # pragma: no cover - jitted
-    """Trilinear value at world (x, y, z); +band outside the box."""
-    nx, ny, nz = values.shape
-    u = x / h - off[0]
-    v = y / h - off[1]
-    w = z / h - off[2]
-    if not (u >= 0.0 and v >= 0.0 and w >= 0.0 and u <= nx - 1 and v <= ny - 1 and w <= nz - 1):
-        return band
-    i = min(int(u), nx - 2)
-    j = min(int(v), ny - 2)
-    k = min(int(w), nz - 2)
-    fu, fv, fw = u - i, v - j, w - k
-    c00 = values[i, j, k] * (1 - fu) + values[i + 1, j, k] * fu
-    c10 = values[i, j + 1, k] * (1 - fu) + values[i + 1, j + 1, k] * fu
-    c01 = values[i, j, k + 1] * (1 - fu) + values[i + 1, j, k + 1] * fu
-    c11 = values[i, j + 1, k + 1] * (1 - fu) + values[i + 1, j + 1, k + 1] * fu
-    c0 = c00 * (1 - fv) + c10 * fv
-    c1 = c01 * (1 - fv) + c11 * fv
-    return c0 * (1 - fw) + c1 * fw
-
-
-@njit(cache=True)
 def _grad(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     e = 0.5 * h
-    gx = (_tri(values, off, h, band, x + e, y, z) - _tri(values, off, h, band, x - e, y, z)) / h
-    gy = (_tri(values, off, h, band, x, y + e, z) - _tri(values, off, h, band, x, y - e, z)) / h
-    gz = (_tri(values, off, h, band, x, y, z + e) - _tri(values, off, h, band, x, y, z - e)) / h
+    f = values
+    gx = (trilinear(f, off, h, band, x + e, y, z) - trilinear(f, off, h, band, x - e, y, z)) / h
+    gy = (trilinear(f, off, h, band, x, y + e, z) - trilinear(f, off, h, band, x, y - e, z)) / h
+    gz = (trilinear(f, off, h, band, x, y, z + e) - trilinear(f, off, h, band, x, y, z - e)) / h
     return gx, gy, gz
 
 
@@ -281,20 +261,20 @@ def _sample_struts(values, off, h, band, p0, p1, start, count, out):  # pragma: 
             x = p0[s, 0] + t * (p1[s, 0] - p0[s, 0])
             y = p0[s, 1] + t * (p1[s, 1] - p0[s, 1])
             z = p0[s, 2] + t * (p1[s, 2] - p0[s, 2])
-            out[start[s] + q] = _tri(values, off, h, band, x, y, z)
+            out[start[s] + q] = trilinear(values, off, h, band, x, y, z)
 
 
 @njit(cache=True)
 def _sample_points(values, off, h, band, pts, out):  # pragma: no cover - jitted
     for n in range(pts.shape[0]):
-        out[n] = _tri(values, off, h, band, pts[n, 0], pts[n, 1], pts[n, 2])
+        out[n] = trilinear(values, off, h, band, pts[n, 0], pts[n, 1], pts[n, 2])
 
 
 @njit(cache=True)
 def _newton(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     """Newton steps to the zero level from a point within the band."""
     for _ in range(8):
-        f = _tri(values, off, h, band, x, y, z)
+        f = trilinear(values, off, h, band, x, y, z)
         if abs(f) < 1e-5 * h:
             break
         gx, gy, gz = _grad(values, off, h, band, x, y, z)
@@ -318,7 +298,7 @@ def _project(values, off, h, band, pts, c_origin, hc, nearest, out, normals):  #
     for n in prange(pts.shape[0]):
         px, py, pz = pts[n, 0], pts[n, 1], pts[n, 2]
         x, y, z = px, py, pz
-        f = _tri(values, off, h, band, x, y, z)
+        f = trilinear(values, off, h, band, x, y, z)
         if f > 0.5 * band:
             # beyond the band: go to the nearest inside coarse sample, bisect back to the surface
             i = min(max(int(np.rint((px - c_origin[0]) / hc)), 0), cx - 1)
@@ -330,7 +310,7 @@ def _project(values, off, h, band, pts, c_origin, hc, nearest, out, normals):  #
             ax, ay, az = px, py, pz
             for _ in range(24):
                 mx, my, mz = 0.5 * (ax + qx), 0.5 * (ay + qy), 0.5 * (az + qz)
-                if _tri(values, off, h, band, mx, my, mz) < 0:
+                if trilinear(values, off, h, band, mx, my, mz) < 0:
                     qx, qy, qz = mx, my, mz
                 else:
                     ax, ay, az = mx, my, mz
@@ -356,7 +336,7 @@ def _project(values, off, h, band, pts, c_origin, hc, nearest, out, normals):  #
                     values, off, h, band, x + step * tx, y + step * ty, z + step * tz
                 )
                 e2 = (px - nx_) ** 2 + (py - ny_) ** 2 + (pz - nz_) ** 2
-                on_surface = abs(_tri(values, off, h, band, nx_, ny_, nz_)) < 0.01 * h
+                on_surface = abs(trilinear(values, off, h, band, nx_, ny_, nz_)) < 0.01 * h
                 if e2 < d2 and on_surface:
                     x, y, z, d2 = nx_, ny_, nz_, e2
                     moved = True
@@ -410,16 +390,6 @@ def _check_diameters(d: np.ndarray, a: float, h: float, where: np.ndarray | None
             f"strut diameter {d[i]:g} mm{at(i)} spans fewer than 2 voxels at voxel {h:g} mm; "
             f"use a voxel of at most {d[i] / 2:.3g} mm"
         )
-
-
-def _check_frame(frame: LatticeFrame | None) -> tuple[np.ndarray, np.ndarray]:
-    if frame is None:
-        return np.zeros(3), np.eye(3)
-    o = np.asarray(frame.origin, dtype=np.float64).reshape(3)
-    r = np.asarray(frame.rotation, dtype=np.float64).reshape(3, 3)
-    if not (np.all(np.isfinite(o)) and np.allclose(r @ r.T, np.eye(3), atol=1e-6)):
-        raise ParameterError("the lattice frame needs a finite origin and an orthonormal rotation")
-    return o, r
 
 
 # ---------------------------------------------------------------------------------------------
@@ -635,7 +605,7 @@ def _inset(values, off, h, band, surf, normal, r, out):  # pragma: no cover - ji
         was_inside = False
         for q in range(1, m + 1):
             s = q * step
-            f = _tri(values, off, h, band, x - s * gx, y - s * gy, z - s * gz)
+            f = trilinear(values, off, h, band, x - s * gx, y - s * gy, z - s * gz)
             if f < 0:
                 was_inside = True
             elif was_inside:
@@ -662,7 +632,7 @@ def _chords_inside(values, off, h, band, pts, same, out):  # pragma: no cover - 
         for q in range(n + 1):
             t = q / n
             x, y, z = pts[i, 0] + t * dx, pts[i, 1] + t * dy, pts[i, 2] + t * dz
-            if _tri(values, off, h, band, x, y, z) >= 0:
+            if trilinear(values, off, h, band, x, y, z) >= 0:
                 ok = False
                 break
         out[i] = ok
@@ -771,7 +741,7 @@ def strut_lattice(
                 f"{strut_diameter!r}"
             ) from err
         _check_diameters(np.array([d]), a, h, None)
-    origin, rot = _check_frame(frame)
+    origin, rot = frame_arrays(frame)
     if solid.is_empty:
         raise ParameterError("the solid scaffold is empty: nothing to fill with a lattice")
 

@@ -98,7 +98,7 @@ from scipy.spatial import cKDTree
 from ..errors import ParameterError
 from ..kernel.fields import capsules
 from ..kernel.levelset import DTYPE, LevelSet, overlap_slices
-from .common import LatticeFrame
+from .common import LatticeFrame, frame_arrays
 
 #: the surfaces of :func:`tpms_sheet`
 TPMS_KINDS = ("gyroid", "schwarz-p", "schwarz-d", "neovius", "iwp", "fischer-koch-s", "lidinoid")
@@ -399,16 +399,6 @@ def _kind_id(kind: str) -> int:
     return TPMS_KINDS.index(kind)
 
 
-def _frame_arrays(frame: LatticeFrame | None) -> tuple[np.ndarray, np.ndarray]:
-    if frame is None:
-        return np.zeros(3), np.eye(3)
-    o = np.asarray(frame.origin, dtype=np.float64).reshape(3)
-    r = np.asarray(frame.rotation, dtype=np.float64).reshape(3, 3)
-    if not (np.all(np.isfinite(o)) and np.allclose(r @ r.T, np.eye(3), atol=1e-6)):
-        raise ParameterError("the lattice frame needs a finite origin and an orthonormal rotation")
-    return o, r
-
-
 # ------------------------------------------------------------------------------------------
 # Rim: edge seam and bridges
 # ------------------------------------------------------------------------------------------
@@ -637,7 +627,7 @@ def tpms_sheet(
     k = _kind_id(kind)
     h = solid.voxel
     cell = _checked_cell(cell_size, h)
-    origin, rot = _frame_arrays(frame)
+    origin, rot = frame_arrays(frame)
     if solid.is_empty:
         raise ParameterError("the solid scaffold is empty: nothing to make porous")
     half_t, graded = _half_thickness(thickness, solid, cell)

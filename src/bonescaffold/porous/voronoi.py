@@ -56,6 +56,7 @@ from scipy.spatial import Voronoi, cKDTree
 from ..errors import ParameterError
 from ..kernel import fields
 from ..kernel.levelset import DTYPE, LevelSet
+from ..kernel.sampling import trilinear
 
 Diameter = float | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -335,30 +336,11 @@ def _deepen(geo: _Geometry, cap: float) -> None:
     _propagate(geo, front)
 
 
-@njit(cache=True)
-def _trilinear_one(grid, ox, oy, oz, h, px, py, pz, outside):  # pragma: no cover - jitted
-    fx, fy, fz = px / h - ox, py / h - oy, pz / h - oz
-    nx, ny, nz = grid.shape
-    i, j, k = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
-    if i < 0 or j < 0 or k < 0 or i >= nx - 1 or j >= ny - 1 or k >= nz - 1:
-        return outside
-    tx, ty, tz = fx - i, fy - j, fz - k
-    c00 = grid[i, j, k] * (1 - tx) + grid[i + 1, j, k] * tx
-    c10 = grid[i, j + 1, k] * (1 - tx) + grid[i + 1, j + 1, k] * tx
-    c01 = grid[i, j, k + 1] * (1 - tx) + grid[i + 1, j, k + 1] * tx
-    c11 = grid[i, j + 1, k + 1] * (1 - tx) + grid[i + 1, j + 1, k + 1] * tx
-    c0 = c00 * (1 - ty) + c10 * ty
-    c1 = c01 * (1 - ty) + c11 * ty
-    return c0 * (1 - tz) + c1 * tz
-
-
 @njit(cache=True, parallel=True)
 def _trilinear_many(grid, off, h, pts, outside):  # pragma: no cover - jitted
     out = np.empty(pts.shape[0])
     for q in prange(pts.shape[0]):
-        out[q] = _trilinear_one(
-            grid, off[0], off[1], off[2], h, pts[q, 0], pts[q, 1], pts[q, 2], outside
-        )
+        out[q] = trilinear(grid, off, h, outside, pts[q, 0], pts[q, 1], pts[q, 2])
     return out
 
 
@@ -379,16 +361,14 @@ def _march_thickness(grid, off, h, pts, normals, max_len, max_depth):  # pragma:
         best = 0.0
         for s in range(1, n_steps + 1):
             t = s * step
-            d = _trilinear_one(
+            d = trilinear(
                 grid,
-                off[0],
-                off[1],
-                off[2],
+                off,
                 h,
+                -1.0,
                 pts[q, 0] - t * normals[q, 0],
                 pts[q, 1] - t * normals[q, 1],
                 pts[q, 2] - t * normals[q, 2],
-                -1.0,
             )
             if d > best:
                 best = d
