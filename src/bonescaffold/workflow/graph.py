@@ -7,10 +7,13 @@ Results live in memory for the session and, optionally, pickled on disk between 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import os
 import pickle
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,8 +23,67 @@ from ..atomic import atomic_open
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
 CACHE_VERSION = 2
-#: memory key prefix of an incremental stage's last result (not a content hash: never pickled)
-_LAST = "last:"
+#: share of the machine's RAM the in-memory results may hold before old ones are dropped
+MEMORY_SHARE = 0.4
+
+
+def result_nbytes(obj: Any, _seen: set[int] | None = None) -> int:
+    """Bytes of the NumPy arrays reachable from a stage result (each array counted once)."""
+    seen = set() if _seen is None else _seen
+    if id(obj) in seen:
+        return 0
+    seen.add(id(obj))
+    if hasattr(obj, "nbytes") and hasattr(obj, "dtype"):
+        return int(obj.nbytes)
+    if isinstance(obj, dict):
+        return sum(result_nbytes(v, seen) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(result_nbytes(v, seen) for v in obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return sum(result_nbytes(getattr(obj, f.name), seen) for f in dataclasses.fields(obj))
+    if hasattr(obj, "__dict__"):
+        return sum(result_nbytes(v, seen) for v in vars(obj).values())
+    return 0
+
+
+class ResultCache(OrderedDict):
+    """In-memory stage results by key, least recently used first, within a byte budget.
+
+    A session of edits at 0.2 mm produces gigabytes of grids; when the budget is exceeded the
+    least recently used results that the current recipe does not use are dropped (they are
+    recomputed, or read from the disk cache, if an edit comes back to them).
+    """
+
+    def __init__(self, budget_bytes: int | None = None) -> None:
+        super().__init__()
+        if budget_bytes is None:
+            import psutil
+
+            env = os.environ.get("BONESCAFFOLD_CACHE_MB")
+            total = psutil.virtual_memory().total
+            budget_bytes = int(float(env) * 2**20) if env else int(MEMORY_SHARE * total)
+        self.budget = budget_bytes
+        self.sizes: dict[str, int] = {}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self.sizes.values())
+
+    def touch(self, key: str) -> Any:
+        self.move_to_end(key)
+        return self[key]
+
+    def put(self, key: str, value: Any, keep: set[str]) -> None:
+        self[key] = value
+        self.sizes[key] = result_nbytes(value)
+        total = self.nbytes
+        for old in list(self.keys()):
+            if total <= self.budget:
+                break
+            if old in keep or old == key:
+                continue
+            total -= self.sizes.pop(old)
+            del self[old]
 
 
 @dataclass(frozen=True)
@@ -59,12 +121,13 @@ class Graph:
     stages: dict[str, Stage]
     recipe: Any
     cache_dir: Path | None = None
-    memory: dict[str, Any] = field(default_factory=dict)
+    memory: ResultCache = field(default_factory=ResultCache)
     ran: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     on_start: Callable[[str], None] | None = None
     on_done: Callable[[str, float], None] | None = None
     _keys: dict[str, str] = field(default_factory=dict)
+    last: dict[str, Any] = field(default_factory=dict)  # incremental stages' last results
 
     def key(self, name: str) -> str:
         if name not in self._keys:
@@ -84,21 +147,21 @@ class Graph:
         k = self.key(name)
         st = self.stages[name]
         if k in self.memory:
-            return self._served(st, self.memory[k])
+            return self._served(st, self.memory.touch(k))
         disk = self._disk_path(name, k)
         if disk is not None and disk.exists():
             with open(disk, "rb") as fh:
                 result = pickle.load(fh)
-            self.memory[k] = result
+            self.memory.put(k, result, set(self._keys.values()))
             return self._served(st, result)
         inputs = [self.get(d) for d in st.deps]
         if self.on_start:
             self.on_start(name)
         t0 = time.perf_counter()
         if st.incremental:
-            prev = self.memory.get(_LAST + name)
+            prev = self.last.get(name)
             result = st.run(st.params(self.recipe), *inputs, prev=prev)
-            self.memory[_LAST + name] = result
+            self.last[name] = result
         else:
             result = st.run(st.params(self.recipe), *inputs)
         dt = time.perf_counter() - t0
@@ -106,7 +169,7 @@ class Graph:
         self.timings[name] = dt
         if self.on_done:
             self.on_done(name, dt)
-        self.memory[k] = result
+        self.memory.put(k, result, set(self._keys.values()))
         if disk is not None:
             with atomic_open(disk) as fh:
                 pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
@@ -114,14 +177,15 @@ class Graph:
 
     def _served(self, st: Stage, result: Any) -> Any:
         if st.incremental:  # the next edit patches what the user last saw
-            self.memory[_LAST + st.name] = result
+            self.last[st.name] = result
         return result
 
     def with_recipe(self, recipe: Any) -> Graph:
         """The same graph and caches for an edited recipe (only changed stages will re-run)."""
         return Graph(
-            self.stages, recipe, self.cache_dir, self.memory, [], {}, self.on_start, self.on_done
-        )
+            self.stages, recipe, self.cache_dir, self.memory, [], {}, self.on_start,
+            self.on_done, last=self.last,
+        )  # fmt: skip
 
     def _disk_path(self, name: str, key: str) -> Path | None:
         if self.cache_dir is None:

@@ -1,0 +1,55 @@
+"""The stage graph's memory: results within a byte budget, the current recipe's never dropped."""
+
+import numpy as np
+
+from bonescaffold.workflow.graph import Graph, ResultCache, Stage, result_nbytes
+
+MB = 2**20
+
+
+def _stages(calls: list[str]) -> dict[str, Stage]:
+    def grid(p):
+        calls.append("grid")
+        return np.full(p["n"], p["v"], dtype=np.float64)
+
+    def doubled(p, g):
+        calls.append("doubled")
+        return {"values": 2.0 * g, "note": "x2"}
+
+    return {
+        "grid": Stage("grid", (), lambda r: {"n": r["n"], "v": r["v"]}, grid),
+        "doubled": Stage("doubled", ("grid",), lambda r: {}, doubled),
+    }
+
+
+def test_result_nbytes_counts_each_array_once():
+    a = np.zeros(1000)
+    assert result_nbytes({"a": a, "b": [a, (a,)], "c": 3}) == a.nbytes
+
+
+def test_old_results_are_dropped_beyond_the_budget_and_recomputed_when_needed():
+    calls: list[str] = []
+    n = MB // 8  # 1 MB per array
+    g = Graph(_stages(calls), {"n": n, "v": 0.0}, memory=ResultCache(budget_bytes=5 * MB))
+    g.get("doubled")
+    for v in range(1, 6):  # five edits: 2 MB of new results each
+        g = g.with_recipe({"n": n, "v": float(v)})
+        assert g.get("doubled")["values"][0] == 2.0 * v
+    assert g.memory.nbytes <= 5 * MB
+    assert len(calls) == 12
+    # the latest recipe's results are still there; the first one's are gone and come back
+    g.get("doubled")
+    assert len(calls) == 12
+    g0 = g.with_recipe({"n": n, "v": 0.0})
+    assert g0.get("doubled")["values"][0] == 0.0
+    assert g0.ran == ["grid", "doubled"]
+
+
+def test_the_current_recipe_is_kept_even_over_budget():
+    calls: list[str] = []
+    n = MB // 8
+    g = Graph(_stages(calls), {"n": n, "v": 1.0}, memory=ResultCache(budget_bytes=MB // 2))
+    g.get("doubled")
+    assert len(g.memory) == 2  # both over budget, both in use
+    g.get("doubled")
+    assert calls == ["grid", "doubled"]
