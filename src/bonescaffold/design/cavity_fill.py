@@ -91,6 +91,7 @@ class Layer:
     guide: bool = False  # a plane placed at a guide-curve vertex (not a base plane)
     bone_curves: list = field(default_factory=list)  # closed zero-level curves of ``bone``
     bone_exact_mm: float = np.inf  # beyond it ``bone`` is clamped; see :func:`bone_field`
+    support: np.ndarray | None = None  # the hull's support function (:func:`_support`)
 
 
 @dataclass
@@ -119,52 +120,57 @@ def _seg_d2(x, y, ax, ay, bx, by):  # pragma: no cover - jitted
 
 
 @njit(cache=True, inline="always")
-def _clip(lo, hi, c0, c1, tol):  # pragma: no cover - jitted
-    """Clip [lo, hi] to {v : c0 + c1·v ≥ −tol}."""
-    if c1 > 0.0:
-        lo = max(lo, (-tol - c0) / c1)
-    elif c1 < 0.0:
-        hi = min(hi, (-tol - c0) / c1)
-    elif c0 < -tol:
-        hi = lo - 1.0
-    return lo, hi
-
-
-@njit(cache=True, inline="always")
-def _feature_range(f, x, ax, ay, bx, by, prev, radius, h, eps):  # pragma: no cover - jitted
+def _feature_range(f, x, ax, ay, dx, dy, ln, rdx, rdy, prev, re, eps):  # pragma: no cover
     """v-interval where the row u = x meets the nearest-point region of feature ``f``: for
-    f < ns the slab of segment f (foot of the perpendicular on it, within ``radius``), else the
+    f < ns the slab of segment f (foot of the perpendicular on it, within ``re``), else the
     wedge of vertex f − ns (beyond the end of the previous segment and before the start of the
-    next, within ``radius``). Padded by ``eps`` (mm) and half a pixel of radius."""
+    next, within ``re``). Padded by ``eps`` (mm). ``rdx``/``rdy`` are 1/dx, 1/dy (0 for 0)."""
     ns = ax.size
-    re = radius + 0.5 * h
     lo, hi = -np.inf, np.inf
     if f < ns:
-        x0, y0 = ax[f], ay[f]
-        dx, dy = bx[f] - x0, by[f] - y0
-        ln = np.sqrt(dx * dx + dy * dy)
-        if ln == 0.0:
+        if ln[f] == 0.0:
             return 1.0, 0.0
-        # 0 ≤ (p − a)·d ≤ |d|²   and   |(p − a) × d| ≤ re·|d|
-        px = x - x0
-        lo, hi = _clip(lo, hi, px * dx - y0 * dy, dy, eps * ln)
-        lo, hi = _clip(lo, hi, ln * ln - px * dx + y0 * dy, -dy, eps * ln)
-        lo, hi = _clip(lo, hi, re * ln - px * dy - y0 * dx, dx, 0.0)
-        lo, hi = _clip(lo, hi, re * ln + px * dy + y0 * dx, -dx, 0.0)
+        y0, px = ay[f], x - ax[f]
+        e1 = eps * ln[f]
+        along_lo, along_hi = -e1 - px * dx[f], ln[f] * ln[f] + e1 - px * dx[f]  # (v − y0)·dy
+        if dy[f] > 0.0:
+            lo, hi = y0 + along_lo * rdy[f], y0 + along_hi * rdy[f]
+        elif dy[f] < 0.0:
+            lo, hi = y0 + along_hi * rdy[f], y0 + along_lo * rdy[f]
+        elif along_lo > 0.0 or along_hi < 0.0:
+            return 1.0, 0.0
+        reln = re * ln[f]  # |(p − a) × d| ≤ re·|d|: (v − y0)·dx within px·dy ± re·|d|
+        c = px * dy[f]
+        if dx[f] > 0.0:
+            lo, hi = max(lo, y0 + (c - reln) * rdx[f]), min(hi, y0 + (c + reln) * rdx[f])
+        elif dx[f] < 0.0:
+            lo, hi = max(lo, y0 + (c + reln) * rdx[f]), min(hi, y0 + (c - reln) * rdx[f])
+        elif abs(c) > reln:
+            return 1.0, 0.0
         return lo, hi
     k = f - ns  # vertex k = start of segment k = end of segment prev[k]
-    vx, vy = ax[k], ay[k]
     q = prev[k]
-    r2 = re * re - (x - vx) * (x - vx)
+    vx, vy = ax[k], ay[k]
+    px = x - vx
+    r2 = re * re - px * px
     if r2 < 0.0:
         return 1.0, 0.0
     r = np.sqrt(r2)
     lo, hi = vy - r, vy + r
-    px = x - vx
-    dx, dy = bx[q] - ax[q], by[q] - ay[q]  # previous segment: (p − v)·d_prev ≥ 0
-    lo, hi = _clip(lo, hi, px * dx - vy * dy, dy, eps * np.sqrt(dx * dx + dy * dy))
-    dx, dy = bx[k] - ax[k], by[k] - ay[k]  # next segment: (p − v)·d_next ≤ 0
-    lo, hi = _clip(lo, hi, -px * dx + vy * dy, -dy, eps * np.sqrt(dx * dx + dy * dy))
+    c = -eps * ln[q] - px * dx[q]  # (p − v)·d_prev ≥ 0: (v − vy)·dy_prev ≥ c
+    if dy[q] > 0.0:
+        lo = max(lo, vy + c * rdy[q])
+    elif dy[q] < 0.0:
+        hi = min(hi, vy + c * rdy[q])
+    elif c > 0.0:
+        return 1.0, 0.0
+    c = eps * ln[k] - px * dx[k]  # (p − v)·d_next ≤ 0: (v − vy)·dy_next ≤ c
+    if dy[k] > 0.0:
+        hi = min(hi, vy + c * rdy[k])
+    elif dy[k] < 0.0:
+        lo = max(lo, vy + c * rdy[k])
+    elif c < 0.0:
+        return 1.0, 0.0
     return lo, hi
 
 
@@ -183,8 +189,18 @@ def _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg):  # pragma: no cov
     r2 = radius * radius
     v0 = gv[0]
     h = gv[1] - gv[0]
-    re = radius + 0.5 * h
+    re = radius + 0.5 * h  # ranges are padded; the test d² < r² decides
     eps = 1e-3 * h
+    dx = bx - ax
+    dy = by - ay
+    ln = np.sqrt(dx * dx + dy * dy)
+    rdx = np.zeros(ns)
+    rdy = np.zeros(ns)
+    for s in range(ns):
+        if dx[s] != 0.0:
+            rdx[s] = 1.0 / dx[s]
+        if dy[s] != 0.0:
+            rdy[s] = 1.0 / dy[s]
     nchunk = min(nu, 64)
     for c in prange(nchunk):
         i0 = c * nu // nchunk
@@ -200,7 +216,7 @@ def _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg):  # pragma: no cov
             ihi = min(i1 - 1, int(np.floor((umax - gu[0]) / h)))
             for i in range(ilo, ihi + 1):
                 x = gu[i]
-                lo, hi = _feature_range(f, x, ax, ay, bx, by, prev, radius, h, eps)
+                lo, hi = _feature_range(f, x, ax, ay, dx, dy, ln, rdx, rdy, prev, re, eps)
                 lo = (lo - v0) / h
                 hi = (hi - v0) / h
                 if not (hi >= lo) or hi < 0.0 or lo > nv - 1:
@@ -307,10 +323,11 @@ def _propagate(gu, gv, ax, ay, bx, by, radius, d2, seg):  # pragma: no cover - j
 
 
 @njit(cache=True, parallel=True)
-def _even_odd(gu, gv, ax, ay, bx, by, inside):  # pragma: no cover - jitted
-    """Crossing-number fill: per row u = gu[i], the crossings of the segments, sorted; a pixel
-    is inside when an odd number of them lie below it in v (half-open rule at vertices)."""
-    nu, nv = inside.shape
+def _signed_sqrt(gu, gv, ax, ay, bx, by, d2):  # pragma: no cover - jitted
+    """d2 → ±√d2 in place, negative inside by the crossing-number (even-odd) rule: per row
+    u = gu[i] the crossings of the segments, sorted; a pixel is inside when an odd number of
+    them lie below it in v (half-open rule at vertices)."""
+    nu, nv = d2.shape
     ns = ax.size
     for i in prange(nu):
         x = gu[i]
@@ -326,7 +343,8 @@ def _even_odd(gu, gv, ax, ay, bx, by, inside):  # pragma: no cover - jitted
             y = gv[j]
             while k < m and c[k] < y:
                 k += 1
-            inside[i, j] = (k & 1) == 1
+            r = np.sqrt(d2[i, j])
+            d2[i, j] = -r if (k & 1) == 1 else r
 
 
 @njit(cache=True)
@@ -410,8 +428,12 @@ def _segments(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return z, z, z, z
     a = np.concatenate([np.asarray(c, dtype=np.float64) for c in curves])
     b = np.concatenate([np.roll(np.asarray(c, dtype=np.float64), -1, axis=0) for c in curves])
-    return (np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]),
-            np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]))  # fmt: skip
+    return (
+        np.ascontiguousarray(a[:, 0]),
+        np.ascontiguousarray(a[:, 1]),
+        np.ascontiguousarray(b[:, 0]),
+        np.ascontiguousarray(b[:, 1]),
+    )
 
 
 def _previous(curves) -> np.ndarray:
@@ -424,44 +446,56 @@ def _previous(curves) -> np.ndarray:
     return np.concatenate(out).astype(np.int64)
 
 
-def polyline_distance(gu: np.ndarray, gv: np.ndarray, curves, radius: float) -> np.ndarray:
-    """Unsigned distance (mm) from the grid ``gu × gv`` to a set of closed polylines.
-
-    Exact (to rounding) at every pixel within ``radius`` mm of a curve; beyond, the distance to
-    some segment of the curves reached by propagation from the neighbours: at least ``radius``,
-    never below the exact value and within one pixel of it. ``gu``/``gv`` are uniform axes."""
-    gu = np.ascontiguousarray(gu, dtype=np.float64)
-    gv = np.ascontiguousarray(gv, dtype=np.float64)
+def _distance2(gu, gv, curves, radius: float, far: bool):
+    """Squared distances (see :func:`polyline_distance`) and the segments as (ax, ay, bx, by)."""
     ax, ay, bx, by = _segments(curves)
     d2 = np.full((gu.size, gv.size), np.inf)
     if ax.size == 0:
-        return d2
+        return d2, (ax, ay, bx, by)
     seg = np.full(d2.shape, -1, dtype=np.int64)
     radius = float(max(radius, 0.0))
     prev = _previous(curves)
     _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg)
-    _far_field(gu, gv, ax, ay, prev, radius, d2, seg)
+    if far:
+        _far_field(gu, gv, ax, ay, prev, radius, d2, seg)
+    return d2, (ax, ay, bx, by)
+
+
+def polyline_distance(gu: np.ndarray, gv: np.ndarray, curves, radius: float) -> np.ndarray:
+    """Unsigned distance (mm) from the grid ``[i, j] = (gu[i], gv[j])`` (1-D uniform axes, mm)
+    to a set of closed polylines (each (k, 2)).
+
+    Exact (to rounding, the same point–segment formula as a brute-force loop) at every pixel
+    within ``radius`` mm of a curve; beyond, the distance to a segment of the curve simplified to
+    within 0.05 pixel, found by propagation from the neighbours: at least ``radius`` and within
+    one pixel of the exact value (a few hundredths of a pixel in practice)."""
+    gu = np.ascontiguousarray(gu, dtype=np.float64)
+    gv = np.ascontiguousarray(gv, dtype=np.float64)
+    d2, _ = _distance2(gu, gv, curves, radius, True)
     return np.sqrt(d2)
 
 
-def polygon_sdf(gu: np.ndarray, gv: np.ndarray, poly: np.ndarray, radius: float) -> np.ndarray:
+def polygon_sdf(
+    gu: np.ndarray, gv: np.ndarray, poly: np.ndarray, radius: float, far: bool = True
+) -> np.ndarray:
     """Signed distance (mm, negative inside) to the closed polygon ``poly`` (k, 2) on the grid
     ``[i, j] = (gu[i], gv[j])`` (1-D uniform axes, mm).
 
     Contract: exact (to rounding, the same point–segment formula as a brute-force loop) at every
-    pixel within ``radius`` mm of the polygon; beyond it, at least ``radius`` in magnitude and
-    within one pixel of the exact distance. Inside is the even-odd rule (crossing numbers along
-    each grid row), so self-touching or several-loop polygons are handled like ``MplPath``; the
-    sign of a pixel lying exactly on an edge is either. Degenerate (repeated) vertices and
-    collinear runs are allowed."""
-    poly = np.asarray(poly, dtype=np.float64)
-    d = polyline_distance(gu, gv, [poly], radius)
-    ax, ay, bx, by = _segments([poly])
-    inside = np.zeros(d.shape, dtype=np.bool_)
-    _even_odd(np.ascontiguousarray(gu, dtype=np.float64),
-              np.ascontiguousarray(gv, dtype=np.float64), ax, ay, bx, by, inside)  # fmt: skip
-    np.negative(d, out=d, where=inside)
-    return d
+    pixel within ``radius`` mm of the polygon; beyond it at least ``radius`` in magnitude and
+    within one pixel of the exact distance (see :func:`polyline_distance`), or +inf with
+    ``far=False`` (not computed). Inside is the even-odd rule (crossing numbers along each grid
+    row), so several-loop or self-touching polygons are handled like ``matplotlib.path``; a
+    pixel lying exactly on an edge may get either sign of its zero. Degenerate (repeated)
+    vertices and collinear runs are allowed."""
+    gu = np.ascontiguousarray(gu, dtype=np.float64)
+    gv = np.ascontiguousarray(gv, dtype=np.float64)
+    d2, (ax, ay, bx, by) = _distance2(gu, gv, [np.asarray(poly, dtype=np.float64)], radius, far)
+    if ax.size:
+        _signed_sqrt(gu, gv, ax, ay, bx, by, d2)  # +inf stays +inf outside, −inf inside
+    if not far:
+        d2[np.isinf(d2)] = np.inf
+    return d2
 
 
 # sections ------------------------------------------------------------------------------------
@@ -554,6 +588,10 @@ def _sample_plane(values, offset, voxel, cval, origin, rot, w, gu, gv, radius, o
         u = gu[i]
         for j in range(gv.size):
             v = gv[j]
+            disk = np.sqrt(u * u + v * v) - radius
+            if disk >= cval:  # the bone's value is ≤ cval: the disk decides
+                out[i, j] = disk
+                continue
             f = cval
             x = (u * rot[0, 0] + v * rot[1, 0] + w * rot[2, 0] + origin[0]) / voxel - offset[0]
             y = (u * rot[0, 1] + v * rot[1, 1] + w * rot[2, 1] + origin[1]) / voxel - offset[1]
@@ -570,14 +608,25 @@ def _sample_plane(values, offset, voxel, cval, origin, rot, w, gu, gv, radius, o
                 c0 = c00 * (1 - fy) + c01 * fy
                 c1 = c10 * (1 - fy) + c11 * fy
                 f = np.float64(np.float32(c0 * (1 - fx) + c1 * fx))
-            out[i, j] = max(f, np.sqrt(u * u + v * v) - radius)
+            out[i, j] = max(f, disk)
 
 
 def _bone_section(bone: LevelSet, frame: Frame, w: float, gu, gv, cyl_radius: float):
     """The bone ∩ disk section at axial ``w`` as sampled (2-D, mm) and its closed contours."""
     b = np.empty((gu.size, gv.size))
-    _sample_plane(bone.values, bone.offset.astype(np.float64), bone.voxel, bone.band,
-                  frame.origin, frame.matrix, float(w), gu, gv, float(cyl_radius), b)  # fmt: skip
+    _sample_plane(
+        bone.values,
+        bone.offset.astype(np.float64),
+        bone.voxel,
+        bone.band,
+        frame.origin,
+        frame.matrix,
+        float(w),
+        gu,
+        gv,
+        float(cyl_radius),
+        b,
+    )
     return b, _contours(b, gu, gv)
 
 
@@ -625,6 +674,10 @@ def _motion(sa: np.ndarray | None, sb: np.ndarray | None) -> float:
     return float(np.abs(sa - sb).max())
 
 
+def _layer_support(layer: Layer) -> np.ndarray | None:
+    return layer.support if layer.support is not None else _support(layer.hull_polygon)
+
+
 def _exact_radius(band: float, motion: float, h: float) -> float:
     """Radius (mm) within which the 2-D fields are computed exactly.
 
@@ -663,10 +716,18 @@ def compute_sections(
     radius = _exact_radius(bone.band, motion, bone.voxel)
     keep = bone.band - bone.voxel
     layers = [
-        Layer(float(w), b, _hull_field(gu, gv, p, radius), p, exact_mm=radius, bone_curves=c,
-              bone_exact_mm=keep)
-        for w, (b, c, p) in zip(ws, secs, strict=True)
-    ]  # fmt: skip
+        Layer(
+            float(w),
+            b,
+            _hull_field(gu, gv, p, radius),
+            p,
+            exact_mm=radius,
+            bone_curves=c,
+            bone_exact_mm=keep,
+            support=sp,
+        )
+        for w, (b, c, p), sp in zip(ws, secs, sup, strict=True)
+    ]
     return layers, frame, gu, gv
 
 
@@ -679,6 +740,10 @@ def _guide_positions(layers: list[Layer], curves, length: float, voxel: float) -
     base = np.array([la.w for la in layers])
     near = np.abs(ws[:, None] - base[None, :]).min(axis=1) <= 1e-3 * voxel
     return ws[~near]
+
+
+def _first(item):
+    return item[0]
 
 
 def add_guide_planes(
@@ -698,19 +763,30 @@ def add_guide_planes(
     extra = _guide_positions(layers, curves, cyl.length, bone.voxel)
     if extra.size == 0:
         return list(layers)
-    base_w = np.array([la.w for la in layers])
     base_r = max((la.exact_mm for la in layers), default=0.0)
+    secs = {float(w): _section(bone, frame, w, gu, gv, cyl.radius) for w in extra}
+    sup = {w: _support(poly) for w, (_, _, poly) in secs.items()}
+    # the neighbours of each new plane in the merged order (base or new planes)
+    order = sorted([(la.w, _layer_support(la)) for la in layers] + list(sup.items()), key=_first)
     new = []
-    for w in extra:
-        b, c, poly = _section(bone, frame, w, gu, gv, cyl.radius)
-        k = int(np.searchsorted(base_w, w))
-        nbrs = [layers[m].hull_polygon for m in (k - 1, k) if 0 <= m < len(layers)]
-        sp = _support(poly)
-        motion = max((_motion(sp, _support(q)) for q in nbrs), default=0.0)
+    for w, (b, c, poly) in secs.items():
+        k = next(m for m, (wm, _) in enumerate(order) if wm == w)
+        nbrs = [order[m][1] for m in (k - 1, k + 1) if 0 <= m < len(order)]
+        motion = max((_motion(sup[w], q) for q in nbrs), default=0.0)
         radius = max(base_r, _exact_radius(bone.band, motion, bone.voxel))
-        hull = _hull_field(gu, gv, poly, radius)
-        new.append(Layer(float(w), b, hull, poly, exact_mm=radius, guide=True, bone_curves=c,
-                         bone_exact_mm=bone.band - bone.voxel))  # fmt: skip
+        new.append(
+            Layer(
+                w,
+                b,
+                _hull_field(gu, gv, poly, radius),
+                poly,
+                exact_mm=radius,
+                guide=True,
+                bone_curves=c,
+                bone_exact_mm=bone.band - bone.voxel,
+                support=sup[w],
+            )
+        )
     return sorted([*layers, *new], key=lambda la: la.w)
 
 
@@ -737,8 +813,8 @@ def apply_fill(
         targets: list[np.ndarray] = []
         for q in curves:
             for t in _plane_crossings(q, layer.w):
-                # a plane at a vertex meets both segments there: pull once
-                if not any(np.array_equal(t, o) for o in targets):
+                # a plane at a vertex meets both segments there: pull once (to rounding)
+                if not any(np.max(np.abs(t - o)) <= 1e-9 for o in targets):
                     targets.append(t)
         for target in targets:
             fill = _guide_layer(fill, gu, gv, target, guides, layer.exact_mm)
@@ -771,8 +847,10 @@ def _guide_layer(fill, gu, gv, target, guides: GuidedFillParams, radius: float) 
     curve = _resample_closed(near, guides.n_points)
     pull = float(np.min(np.linalg.norm(curve - target, axis=1)))
     curve = pull_curve(curve, target, guides.n_affected)
-    # the pulled contour moves up to ``pull`` further than the hull does between planes
-    return np.minimum(fill, polygon_sdf(gu, gv, curve, radius + pull))
+    # The pulled contour moves up to ``pull`` further than the hull does between planes, so the
+    # pull is exact within radius + pull of it. Beyond, both fields are beyond the exact radius
+    # with the same sign (the contour moved at most ``pull``): there the fill is kept as it is.
+    return np.minimum(fill, polygon_sdf(gu, gv, curve, radius + pull, far=False))
 
 
 # loft ------------------------------------------------------------------------------------------
@@ -841,21 +919,46 @@ def _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh, length, radius, band, lo
     au = min(max(fu - iu, 0.0), 1.0)
     av = min(max(fv - iv, 0.0), 1.0)
     e = 0.0
-    for layer, wl in ((lo, 1.0 - t), (hi, t)):
-        if wl == 0.0:
-            continue
-        f00 = fills[layer, iu, iv]
-        f10 = fills[layer, iu + 1, iv]
-        f01 = fills[layer, iu, iv + 1]
-        f11 = fills[layer, iu + 1, iv + 1]
-        e += wl * ((1 - au) * ((1 - av) * f00 + av * f01) + au * ((1 - av) * f10 + av * f11))
+    if t != 1.0:
+        e += (1.0 - t) * _bilinear(fills, lo, iu, iv, au, av)
+    if t != 0.0:
+        e += t * _bilinear(fills, hi, iu, iv, au, av)
     e = max(e, bound)
     return min(max(e, -band), band), lo
 
 
 @njit(cache=True, inline="always")
-def _classify(i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh,
-              length, radius, band, lo):  # fmt: skip  # pragma: no cover - jitted
+def _bilinear(fills, layer, iu, iv, au, av):  # pragma: no cover - jitted
+    f00 = fills[layer, iu, iv]
+    f10 = fills[layer, iu + 1, iv]
+    f01 = fills[layer, iu, iv + 1]
+    f11 = fills[layer, iu + 1, iv + 1]
+    return (1 - au) * ((1 - av) * f00 + av * f01) + au * ((1 - av) * f10 + av * f11)
+
+
+@njit(cache=True, inline="always")
+def _classify(
+    i0,
+    i1,
+    j0,
+    j1,
+    k0,
+    k1,
+    offset,
+    h,
+    origin,
+    rot,
+    ws,
+    tmin,
+    tmax,
+    u0,
+    v0,
+    gh,
+    length,
+    radius,
+    band,
+    lo,
+):  # pragma: no cover - jitted
     """What the loft is on the voxel box [i0, i1) × [j0, j1) × [k0, k1): (value, full, lo) with
     value the constant it is when it is one (else NaN), full False when only the cylinder and
     caps matter there (every field value it can read is ≤ −band), lo a layer index near it.
@@ -922,41 +1025,18 @@ def _classify(i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, tmin, tmax, u0
     return np.nan, True, la
 
 
-@njit(cache=True, inline="always")
-def _loft_box(values, i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, fills, u0, v0, gh,
-              length, radius, band, lo, const, full):  # fmt: skip  # pragma: no cover - jitted
-    if not np.isnan(const):
-        for i in range(i0, i1):
-            for j in range(j0, j1):
-                for k in range(k0, k1):
-                    values[i, j, k] = const
-        return
-    for i in range(i0, i1):
-        px = (offset[0] + i) * h - origin[0]
-        for j in range(j0, j1):
-            py = (offset[1] + j) * h - origin[1]
-            lv = lo
-            for k in range(k0, k1):
-                pz = (offset[2] + k) * h - origin[2]
-                e, lv = _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh,
-                                    length, radius, band, lv, full)  # fmt: skip
-                values[i, j, k] = e
-
-
 @njit(cache=True, parallel=True)
-def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band):
-    """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder.
-
-    Per voxel: e = (1 − t)·bilinear(lo) + t·bilinear(hi), then max(e, caps, cylinder), clamped
-    to ±band. Blocks of ``_BLOCK``³ voxels (then their octants) that :func:`_classify` proves
-    constant (outside the cylinder, or every field value they can read ≥ band, or ≤ −band away
-    from the cylinder) are filled without visiting the fields; the rest voxel by voxel, with
-    the same arithmetic as a plain per-voxel loop."""
-    nx, ny, nz = values.shape
-    tmin, tmax = _tile_bounds(fills, _TILE)
+def _loft_codes(
+    shape, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh, length, radius, band
+):  # pragma: no cover - jitted
+    """Per box of ``_BLOCK // 2`` voxels a side: 0 = +band, 1 = −band, 2 = only the cylinder
+    and caps matter, 3 = compute (:func:`_classify` on ``_BLOCK`` boxes, then on the octants
+    of the mixed ones)."""
+    nx, ny, nz = shape
     B = _BLOCK
     S = B // 2
     nbx, nby, nbz = (nx + B - 1) // B, (ny + B - 1) // B, (nz + B - 1) // B
+    codes = np.empty(((nx + S - 1) // S, (ny + S - 1) // S, (nz + S - 1) // S), dtype=np.int8)
     for bij in prange(nbx * nby):
         bi, bj = bij // nby, bij % nby
         i0, i1 = bi * B, min(bi * B + B, nx)
@@ -964,21 +1044,200 @@ def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius,
         lo = 0
         for bk in range(nbz):
             k0, k1 = bk * B, min(bk * B + B, nz)
-            const, full, lo = _classify(i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws,
-                                        tmin, tmax, u0, v0, gh, length, radius, band, lo)  # fmt: skip
-            if not (np.isnan(const) and full):
-                _loft_box(values, i0, i1, j0, j1, k0, k1, offset, h, origin, rot, ws, fills,
-                          u0, v0, gh, length, radius, band, lo, const, full)  # fmt: skip
-                continue
-            for si in range(i0, i1, S):  # a mixed block: its octants one by one
+            const, full, lo = _classify(
+                i0,
+                i1,
+                j0,
+                j1,
+                k0,
+                k1,
+                offset,
+                h,
+                origin,
+                rot,
+                ws,
+                tmin,
+                tmax,
+                u0,
+                v0,
+                gh,
+                length,
+                radius,
+                band,
+                lo,
+            )
+            for si in range(i0, i1, S):
                 for sj in range(j0, j1, S):
                     for sk in range(k0, k1, S):
-                        si1, sj1, sk1 = min(si + S, i1), min(sj + S, j1), min(sk + S, k1)
-                        c2, f2, l2 = _classify(si, si1, sj, sj1, sk, sk1, offset, h, origin,
-                                               rot, ws, tmin, tmax, u0, v0, gh, length,
-                                               radius, band, lo)  # fmt: skip
-                        _loft_box(values, si, si1, sj, sj1, sk, sk1, offset, h, origin, rot,
-                                  ws, fills, u0, v0, gh, length, radius, band, l2, c2, f2)  # fmt: skip
+                        c, f = const, full
+                        if np.isnan(const) and full:  # mixed: look at the octant itself
+                            c, f, _ = _classify(
+                                si,
+                                min(si + S, i1),
+                                sj,
+                                min(sj + S, j1),
+                                sk,
+                                min(sk + S, k1),
+                                offset,
+                                h,
+                                origin,
+                                rot,
+                                ws,
+                                tmin,
+                                tmax,
+                                u0,
+                                v0,
+                                gh,
+                                length,
+                                radius,
+                                band,
+                                lo,
+                            )
+                        code = 3 if f else 2
+                        if c == band:
+                            code = 0
+                        elif c == -band:
+                            code = 1
+                        codes[si // S, sj // S, sk // S] = code
+    return codes
+
+
+@njit(cache=True, inline="always")
+def _loft_row(
+    values,
+    i,
+    j,
+    k0,
+    k1,
+    px,
+    py,
+    offset,
+    h,
+    origin,
+    rot,
+    ws,
+    fills,
+    u0,
+    v0,
+    gh,
+    length,
+    radius,
+    band,
+    lo,
+    full,
+    cache,
+):  # pragma: no cover - jitted
+    """:func:`_loft_voxel` on voxels k0 … k1 − 1 of row (i, j) when u and v do not vary along it
+    (the same arithmetic: the in-plane terms computed once, each layer's bilinear value at most
+    once per row, kept in ``cache`` — ``cache[-1]`` NaN means not started)."""
+    nl, nu, nv = fills.shape
+    pz = (offset[2] + k0) * h - origin[2]
+    u = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz
+    v = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz
+    cyl = np.sqrt(u * u + v * v) - radius
+    fu = (u - u0) / gh
+    fv = (v - v0) / gh
+    iu = min(max(int(np.floor(fu)), 0), nu - 2)
+    iv = min(max(int(np.floor(fv)), 0), nv - 2)
+    au = min(max(fu - iu, 0.0), 1.0)
+    av = min(max(fv - iv, 0.0), 1.0)
+    if np.isnan(cache[nl]):
+        cache[:] = np.nan
+        cache[nl] = 0.0
+    for k in range(k0, k1):
+        pz = (offset[2] + k) * h - origin[2]
+        w = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz
+        cap = max(-w, w - length)
+        bound = max(cap, cyl)
+        if bound >= band:
+            values[i, j, k] = band
+            continue
+        if not full:
+            values[i, j, k] = min(max(bound, -band), band)
+            continue
+        wc = min(max(w, ws[0]), ws[nl - 1])
+        lo = _layer_below(ws, wc, lo)
+        hi = lo + 1
+        t = (wc - ws[lo]) / (ws[hi] - ws[lo]) if ws[hi] > ws[lo] else 0.0
+        e = 0.0
+        if t != 1.0:
+            if np.isnan(cache[lo]):
+                cache[lo] = _bilinear(fills, lo, iu, iv, au, av)
+            e += (1.0 - t) * cache[lo]
+        if t != 0.0:
+            if np.isnan(cache[hi]):
+                cache[hi] = _bilinear(fills, hi, iu, iv, au, av)
+            e += t * cache[hi]
+        e = max(e, bound)
+        values[i, j, k] = min(max(e, -band), band)
+    return lo
+
+
+@njit(cache=True, parallel=True)
+def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band):
+    """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder.
+
+    Per voxel: e = (1 − t)·bilinear(lo) + t·bilinear(hi), then max(e, caps, cylinder), clamped
+    to ±band. Boxes that :func:`_classify` proves constant (outside the cylinder, or every field
+    value they can read ≥ band, or ≤ −band away from the cylinder) are filled without visiting
+    the fields; the rest voxel by voxel, with the same arithmetic as a plain per-voxel loop."""
+    nx, ny, nz = values.shape
+    nl = ws.size
+    tmin, tmax = _tile_bounds(fills, _TILE)
+    codes = _loft_codes(
+        values.shape, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh, length, radius, band
+    )
+    S = _BLOCK // 2
+    # the ROI axis along the lattice's k: u and v are the same along a row (k varies only w)
+    aligned = rot[0, 2] == 0.0 and rot[1, 2] == 0.0
+    for i in prange(nx):
+        px = (offset[0] + i) * h - origin[0]
+        cache = np.empty(nl + 1)
+        for j in range(ny):
+            py = (offset[1] + j) * h - origin[1]
+            lv = 0
+            cache[nl] = np.nan  # the row's bilinear values per layer are not known yet
+            row = codes[i // S, j // S]
+            for sk in range(row.size):
+                k0, k1 = sk * S, min(sk * S + S, nz)
+                code = row[sk]
+                if code <= 1:
+                    c = band if code == 0 else -band
+                    for k in range(k0, k1):
+                        values[i, j, k] = c
+                    continue
+                if aligned:
+                    lv = _loft_row(
+                        values,
+                        i,
+                        j,
+                        k0,
+                        k1,
+                        px,
+                        py,
+                        offset,
+                        h,
+                        origin,
+                        rot,
+                        ws,
+                        fills,
+                        u0,
+                        v0,
+                        gh,
+                        length,
+                        radius,
+                        band,
+                        lv,
+                        code == 3,
+                        cache,
+                    )
+                    continue
+                for k in range(k0, k1):
+                    pz = (offset[2] + k) * h - origin[2]
+                    e, lv = _loft_voxel(
+                        px, py, pz, rot, ws, fills, u0, v0, gh, length, radius, band, lv, code == 3
+                    )
+                    values[i, j, k] = e
 
 
 def loft(layers: list[Layer], frame: Frame, gu, gv, cyl: Cylinder, voxel: float, band: float):
