@@ -202,7 +202,8 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     the distance to the nearest of ``sites`` (the support's zero crossings of the lattice edges
     up to t + band around the box, which lie within about a voxel of each other, so at height
     t the error is below h²/(2t)). Only samples inside the footprint ``tube`` (+ band) are
-    measured; elsewhere the layer is +band.
+    measured; elsewhere the layer is +band. Samples farther than ~2 voxels from the upper face
+    get a bound of the right sign instead of the exact height (see the coarse pass).
     """
     band = np.float32(sup.band)
     u = sup.values
@@ -210,14 +211,33 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     inside = u <= 0
     layer[inside] = np.minimum(-u[inside], band)
     cand = np.argwhere((u > 0) & (tube.values < band))
-    if len(cand) and len(sites):
-        # an unbalanced tree answers the many "nothing within the bound" queries ~3x faster
-        tree = cKDTree(sites, balanced_tree=False, compact_nodes=False)
-        d, _ = tree.query(
-            (cand + sup.offset) * sup.voxel, distance_upper_bound=t + float(band), workers=-1
-        )
-        idx = tuple(cand.T)
-        layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
+    if len(cand) == 0 or len(sites) == 0:
+        return layer
+    h = sup.voxel
+    reach = t + float(band)
+    # an unbalanced tree answers the many "nothing within the bound" queries ~3x faster
+    tree = cKDTree(sites, balanced_tree=False, compact_nodes=False)
+
+    def height(ijk: np.ndarray, bound: float) -> np.ndarray:
+        d, _ = tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
+        return d
+
+    # Coarse pass on every other sample: d is 1-Lipschitz and each sample lies within h·√3 of
+    # its coarse neighbour, so samples clearly inside the layer or clearly above it are
+    # settled from there (the plate is a sign-exact field; only samples near its upper face
+    # need the exact height, which the fine pass gives them).
+    coarse = (cand + 1) // 2  # index of the nearest even sample, halved
+    dims = coarse.max(axis=0) + 1
+    flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]
+    keys, inverse = np.unique(flat, return_inverse=True)
+    ck = np.stack(np.unravel_index(keys, tuple(int(x) for x in dims)), axis=1)
+    dc = height(2 * ck, reach + 2.0 * h)[inverse]
+    slack = h * np.sqrt(3.0)
+    near = np.abs(dc - t) <= slack + 2.0 * h
+    d = np.where(dc - t < 0.0, dc + slack, np.inf)  # settled inside: an upper bound of d
+    d[near] = height(cand[near], reach)
+    idx = tuple(cand.T)
+    layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
     return layer
 
 

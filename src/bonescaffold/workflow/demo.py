@@ -8,7 +8,9 @@ import numpy as np
 
 from .recipe import Recipe
 
-DEMO_VOXEL_MM = 0.4
+#: the demo's lattice spacing (mm): ~17 s warm on 2 cores (0.2 mm, clinical: ~40 s), leaving
+#: room for Numba's one-time compilation on a fresh checkout within the two-minute budget
+DEMO_VOXEL_MM = 0.3
 
 
 #: the demo's architectures: a Voronoi body and a gyroid body (paper Table 2 parameters)
