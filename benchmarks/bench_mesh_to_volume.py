@@ -8,6 +8,15 @@ total voxels, peak traced memory (numpy allocations), the volume error of the le
 ``FloatGrid.createLevelSetFromPolygons`` on the same arrays (Debian's ``/usr/bin/python3``
 with ``pyopenvdb``, in a subprocess; arrays passed as .npy files) with our time ÷ theirs.
 The load average is printed because the machine may be shared: compare minima then.
+
+A second table (skip it with ``--no-box``) compares the whole-mesh field cropped to a box
+(``mesh_to_levelset`` then ``resize``, what the workflow did before) with the sub-box mode
+(``mesh_to_levelset(..., box=...)``, what it does now) at ``--box-voxel`` (0.2 mm): the phantom
+femur with the workflow's keep box (ROI cylinder (0, 0, 48)–(0, 0, 112), radius 27 mm, plus the
+15 mm margin) and the packaged tibia (a long bone, ~335 mm) with a 60 mm box in its middle (its
+section there, all of it). Times are wall seconds (median and min of ``--repeats`` after a
+warm-up, the two interleaved), peaks are traced numpy memory of one run; "same" checks that
+the two agree bit for bit.
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from bonescaffold.kernel import measure
+from bonescaffold.kernel.levelset import DEFAULT_BAND_VOXELS, index_box, resize
 from bonescaffold.kernel.mesh_to_volume import mesh_to_levelset
 from bonescaffold.mesh.core import Mesh
 
@@ -122,6 +132,81 @@ def _ours(mesh: Mesh, h: float, repeats: int) -> dict:
     return r
 
 
+def _box_cases(h: float) -> list[tuple[str, Mesh, tuple[np.ndarray, tuple[int, int, int]]]]:
+    """(name, mesh, keep box) of the sub-box comparison at voxel ``h``."""
+    from bonescaffold.cases.defect import load_tibia
+    from bonescaffold.cases.phantom import malunited_femur
+    from bonescaffold.design.frame import Cylinder
+    from bonescaffold.workflow.stages import BONE_MARGIN_MM
+
+    pad = DEFAULT_BAND_VOXELS * h + h
+    femur = malunited_femur(seed=0).mesh()
+    lo, hi = Cylinder(p0=(0, 0, 48), p1=(0, 0, 112), radius=27.0).bounds()
+    femur_box = index_box(lo - BONE_MARGIN_MM, hi + BONE_MARGIN_MM, h, pad_mm=pad)
+    tibia = load_tibia()
+    v = tibia.vertices
+    zm = 0.5 * (v[:, 2].min() + v[:, 2].max())
+    sec = v[np.abs(v[:, 2] - zm) <= 30.0]
+    lo = np.r_[sec[:, :2].min(axis=0), zm - 30.0]
+    hi = np.r_[sec[:, :2].max(axis=0), zm + 30.0]
+    return [
+        ("phantom femur, workflow keep box", femur, femur_box),
+        ("tibia, 60 mm box in the middle", tibia, index_box(lo, hi, h, pad_mm=pad)),
+    ]
+
+
+def _peak(fn) -> int:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def _box_table(h: float, repeats: int) -> None:
+    print(f"\nsub-box vs whole mesh then crop, voxel {h} mm")
+    print(
+        f"{'case':34} {'mesh tris':>9} {'whole vox':>11} {'box vox':>11} | "
+        f"{'crop s':>7} {'min s':>6} {'peak MiB':>8} | {'box s':>6} {'min s':>6} "
+        f"{'peak MiB':>8} | {'speed-up':>8} {'mem ÷':>6} {'same':>4}"
+    )
+    for name, mesh, (offset, shape) in _box_cases(h):
+
+        def crop(mesh=mesh, offset=offset, shape=shape):
+            return resize(mesh_to_levelset(mesh, h), offset, shape)
+
+        def box(mesh=mesh, offset=offset, shape=shape):
+            return mesh_to_levelset(mesh, h, box=(offset, shape))
+
+        box()  # warm-up (JIT compile or cache load)
+        rc, rb = {}, {}
+        for _ in range(repeats):  # interleaved: a change of the machine's load hits both
+            ref, r = _timed(crop, 1)
+            del ref
+            for k, x in r.items():
+                rc.setdefault(k, []).append(x)
+            ours, r = _timed(box, 1)
+            del ours
+            for k, x in r.items():
+                rb.setdefault(k, []).append(x)
+        rc = dict(t=statistics.median(rc["t"]), t_min=min(rc["t_min"]))
+        rb = dict(t=statistics.median(rb["t"]), t_min=min(rb["t_min"]))
+        ref, ours = crop(), box()
+        same = np.array_equal(ref.values.view(np.uint32), ours.values.view(np.uint32))
+        del ref, ours
+        pc, pb = _peak(crop), _peak(box)
+        _, whole_shape = index_box(*mesh.bounds, h, pad_mm=DEFAULT_BAND_VOXELS * h + h)
+        n_whole = int(np.prod(whole_shape))
+        print(
+            f"{name:34} {mesh.n_faces:9,} {n_whole:11,} {int(np.prod(shape)):11,} | "
+            f"{rc['t']:7.3f} {rc['t_min']:6.3f} {pc / 2**20:8.0f} | {rb['t']:6.3f} "
+            f"{rb['t_min']:6.3f} {pb / 2**20:8.0f} | {rc['t_min'] / rb['t_min']:8.1f} "
+            f"{pc / pb:6.1f} {'yes' if same else 'NO':>4}",
+            flush=True,
+        )
+
+
 _VDB_SCRIPT = r"""
 import json, statistics, sys, time
 import numpy as np, pyopenvdb as vdb
@@ -168,6 +253,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.4, 0.3, 0.2])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-vdb", action="store_true")
+    ap.add_argument("--no-box", action="store_true", help="skip the sub-box comparison")
+    ap.add_argument("--box-voxel", type=float, default=0.2)
     args = ap.parse_args(argv)
     mesh = bumpy_tube()
     print(f"{mesh.name}: {mesh.n_faces:,} triangles, mesh volume {mesh.volume:,.1f} mm³")
@@ -195,6 +282,8 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['t'] / v['t']:8.2f}"
             )
         print(row, flush=True)
+    if not args.no_box:
+        _box_table(args.box_voxel, args.repeats)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,14 @@ Threads own disjoint slabs of the first lattice axis (each triangle is binned in
 its grown box touches and clipped to it), so there are no write races, and as the minimum and
 the crossing counts do not depend on the order of the triangles, neither does the result
 depend on the number of threads. Units are mm; negative inside.
+
+**Sub-boxes.** The same pass can fill any sub-box of the mesh's box (``mesh_to_levelset(...,
+box=...)``) with the very values it would have there: the arithmetic stays in the mesh box's
+index frame, a ray's crossings before the box are counted on the box's first sample and those
+beyond it per ray into its total (the winding numbers and abstentions of whole rays), and the
+far-region step, which needs regions the box would cut, falls back to the whole box when the
+box holds a sample it could change (meshes with holes only). The thread owning the box's last
+x-slab is the only one writing the x overflow; the y and z overflows are per x index.
 """
 
 from __future__ import annotations
@@ -287,10 +295,18 @@ def _inv_or_zero(x):  # pragma: no cover - jitted
 
 @njit(cache=True, fastmath=_CONTRACT)
 def _distance_triangle(
-    d2, ax, ay, az, bx, by, bz, cx, cy, cz, lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, n2, b
-):  # pragma: no cover - jitted
+    d2, ax, ay, az, bx, by, bz, cx, cy, cz, lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, n2, b,
+    o0, o1, klo, khi,
+):  # fmt: skip  # pragma: no cover - jitted
     """Lower ``d2`` (flat, squared distance in voxels) with one triangle, for the samples of
     the box [lo0, hi0] x [lo1, hi1] x [lo2, hi2] that can lie within ``b`` of it.
+
+    Indices are those of the frame the vertices are given in (columns of ``n2`` samples along
+    axis 2); ``d2`` holds the sub-box whose first sample is frame index (o0, o1, klo) and
+    whose columns span [klo, khi] (strides ``s0``, ``s1``, 1). The range visited in a column,
+    including its padding to whole vectors, is worked out on the frame's column and only then
+    cut to [klo, khi], so a sample sees exactly the triangles it sees when the sub-box is the
+    whole frame.
 
     The exact squared distance is the squared distance to the plane when the sample projects
     inside the triangle (all three in-plane edge functions <= 0), else the least squared
@@ -362,8 +378,13 @@ def _distance_triangle(
             if n <= n2:
                 k0 = min(k0, n2 - n)
                 k1 = k0 + n - 1
+            k0 = max(k0, klo)
+            k1 = min(k1, khi)
+            if k1 < k0:
+                continue
             # a slice indexed from 0 lets the compiler drop negative-index checks (and vectorise)
-            col = d2[i * s0 + j * s1 + k0 : i * s0 + j * s1 + k1 + 1]
+            base = (i - o0) * s0 + (j - o1) * s1 - klo
+            col = d2[base + k0 : base + k1 + 1]
             for kk in range(k1 - k0 + 1):
                 k = np.float64(k0 + kk)
                 pd = fpd + nz * k
@@ -397,12 +418,20 @@ def _edge(id0, u0, v0, id1, u1, v1, s):  # pragma: no cover - jitted
 
 @njit(cache=True)
 def _crossings_triangle(
-    wind, u0, v0, a0, u1, v1, a1, u2, v2, a2, id0, id1, id2,
-    ulo, uhi, vlo, vhi, klo, khi, su, sv, sa,
+    wind, over, u0, v0, a0, u1, v1, a1, u2, v2, a2, id0, id1, id2,
+    ulo, uhi, vlo, vhi, klo, khi, uo, vo, ao, an, su, sv, sa, ou, ov,
 ):  # fmt: skip  # pragma: no cover - jitted
     """Add the triangle's ±1 to ``wind`` (flat int8) at the first sample beyond its crossing
     with every lattice ray along axis ``a``, in a cyclic frame (u, v, a); rays with u in
     [ulo, uhi] and v in [vlo, vhi], writes with a-index in [klo, khi].
+
+    Indices are frame indices; ``wind`` holds the box whose first sample is (uo, vo, ao) and
+    which has ``an`` samples along a (strides su, sv, sa). A crossing before the box lands on
+    its first sample ``ao``, so the cumulative sum along a starts from the winding number of
+    the ray before the box. One beyond the box's last sample ``ao + an - 1`` is added to
+    ``over`` (flat int8 per ray, strides ou, ov) by the caller whose range ends there
+    (``khi == ao + an - 1``) and by no other, so the total over the whole ray is the last
+    cumulative sum plus ``over``.
 
     A ray through an edge or a vertex is counted by exactly one of the triangles around it:
     the tie rule is that of moving every ray by one fixed infinitesimal offset.
@@ -435,22 +464,34 @@ def _crossings_triangle(
                 continue
             # barycentric weights: e0 (edge 0-1) belongs to vertex 2, e1 to 0, e2 to 1
             t = (e1 * a0 + e2 * a1 + e0 * a2) / (e0 + e1 + e2)
-            k = max(math.floor(t) + 1, 0)
+            k = max(math.floor(t) + 1, ao)
+            if k >= ao + an:
+                if khi == ao + an - 1:
+                    over[(iu - uo) * ou + (iv - vo) * ov] += delta
+                continue
             if k < klo or k > khi:
                 continue
-            idx = iu * su + iv * sv + k * sa
+            idx = (iu - uo) * su + (iv - vo) * sv + (k - ao) * sa
             wind[idx] += delta
 
 
 @njit(cache=True, parallel=True)
 def _rasterise(
-    V, F, bounds, ptr, tris, shape, b, dist, wind, with_sign
+    V, F, bounds, ptr, tris, frame, lo, shape, b, dist, wind, over_x, over_y, over_z, with_sign
 ):  # pragma: no cover - jitted
-    """All triangles of every slab: distance, and (with_sign) the crossings of the 3 axes."""
-    n1, n2 = shape[1], shape[2]
+    """All triangles of every slab: distance, and (with_sign) the crossings of the 3 axes.
+
+    ``V`` is in the index units of the frame (``frame`` samples per axis, the box the
+    distance loop pads its columns in); the arrays hold the box of ``shape`` samples starting
+    at frame index ``lo``, and the slab ``bounds`` are box indices along axis 0.
+    """
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    l0, l1, l2 = lo[0], lo[1], lo[2]
+    h1, h2 = l1 + n1 - 1, l2 + n2 - 1
     s0, s1, s2 = n1 * n2, n2, 1
     for s in prange(len(bounds) - 1):
-        i0, i1 = bounds[s], bounds[s + 1] - 1  # this thread owns axis-0 indices i0..i1
+        # this thread owns axis-0 frame indices i0..i1
+        i0, i1 = l0 + bounds[s], l0 + bounds[s + 1] - 1
         for q in range(ptr[s], ptr[s + 1]):
             t = tris[q]
             ia, ib, ic = F[t, 0], F[t, 1], F[t, 2]
@@ -459,20 +500,25 @@ def _rasterise(
             cx, cy, cz = V[ic, 0], V[ic, 1], V[ic, 2]
             lo0 = max(math.ceil(min(ax, bx, cx) - b), i0)
             hi0 = min(math.floor(max(ax, bx, cx) + b), i1)
-            lo1 = max(math.ceil(min(ay, by, cy) - b), 0)
-            hi1 = min(math.floor(max(ay, by, cy) + b), n1 - 1)
+            lo1 = max(math.ceil(min(ay, by, cy) - b), l1)
+            hi1 = min(math.floor(max(ay, by, cy) + b), h1)
+            # the column range on the frame: the padding of the distance loop depends on it
             lo2 = max(math.ceil(min(az, bz, cz) - b), 0)
-            hi2 = min(math.floor(max(az, bz, cz) + b), n2 - 1)
-            if lo0 <= hi0 and lo1 <= hi1 and lo2 <= hi2:
+            hi2 = min(math.floor(max(az, bz, cz) + b), frame[2] - 1)
+            if lo0 <= hi0 and lo1 <= hi1 and max(lo2, l2) <= min(hi2, h2):
                 _distance_triangle(dist, ax, ay, az, bx, by, bz, cx, cy, cz,
-                                   lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, n2, b)  # fmt: skip
+                                   lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, frame[2], b,
+                                   l0, l1, l2, h2)  # fmt: skip
             if with_sign:
-                _crossings_triangle(wind[0], ay, az, ax, by, bz, bx, cy, cz, cx, ia, ib, ic,
-                                    0, n1 - 1, 0, n2 - 1, i0, i1, s1, s2, s0)  # fmt: skip
-                _crossings_triangle(wind[1], az, ax, ay, bz, bx, by, cz, cx, cy, ia, ib, ic,
-                                    0, n2 - 1, i0, i1, 0, n1 - 1, s2, s0, s1)  # fmt: skip
-                _crossings_triangle(wind[2], ax, ay, az, bx, by, bz, cx, cy, cz, ia, ib, ic,
-                                    i0, i1, 0, n1 - 1, 0, n2 - 1, s0, s1, s2)  # fmt: skip
+                _crossings_triangle(wind[0], over_x, ay, az, ax, by, bz, bx, cy, cz, cx,
+                                    ia, ib, ic, l1, h1, l2, h2, i0, i1,
+                                    l1, l2, l0, n0, s1, s2, s0, n2, 1)  # fmt: skip
+                _crossings_triangle(wind[1], over_y, az, ax, ay, bz, bx, by, cz, cx, cy,
+                                    ia, ib, ic, l2, h2, i0, i1, l1, h1,
+                                    l2, l0, l1, n1, s2, s0, s1, 1, n2)  # fmt: skip
+                _crossings_triangle(wind[2], over_z, ax, ay, az, bx, by, bz, cx, cy, cz,
+                                    ia, ib, ic, i0, i1, l1, h1, l2, h2,
+                                    l0, l1, l2, n2, s0, s1, s2, n1, 1)  # fmt: skip
 
 
 @njit(cache=True, parallel=True)
@@ -488,41 +534,71 @@ def _sum_along_x(wx):  # pragma: no cover - jitted
 
 
 @njit(cache=True, parallel=True)
-def _finish(dist, wx, wy, wz, h, band, with_sign):  # pragma: no cover - jitted
+def _count_weak_far(weak, values, band):  # pragma: no cover - jitted
+    """Number of samples with a weak vote (``weak`` != 0) and |value| >= band."""
+    nx, ny, nz = values.shape
+    count = np.zeros(nx, np.int64)
+    for i in prange(nx):
+        n = 0
+        for j in range(ny):
+            for k in range(nz):
+                n += (weak[i, j, k] != 0) & (abs(values[i, j, k]) >= band)
+        count[i] = n
+    return count.sum()
+
+
+@njit(cache=True, parallel=True)
+def _finish(dist, wx, wy, wz, over_x, over_y, over_z, h, band, with_sign):  # pragma: no cover
     """Squared distance in voxels → mm, clamped to the band, signed by the vote of three axes;
     in place in ``dist``.
 
     A ray whose total winding is not zero passed through a hole (or an unrepairable edge): it
-    abstains. The majority of the remaining axes decides; a tie falls back to all three.
-    Returns the number of samples that had at least one ray abstain; ``wz`` is overwritten
-    with 1 where the vote was not three valid, unanimous axes (a weak vote).
+    abstains. The total is the cumulative sum at the box's far end plus the ray's crossings
+    beyond the box (``over_*``, zero when the box is the mesh's). The majority of the remaining
+    axes decides; a tie falls back to all three. Returns the number of samples that had at
+    least one ray abstain; ``wz`` is overwritten with 1 where the vote was not three valid,
+    unanimous axes (a weak vote).
     """
     nx, ny, nz = dist.shape
     abstained = np.zeros(nx, np.int64)
+    # validity of the x rays (int8 sums wrap: compared modulo 256 like the cumulative sums)
+    valid_x = np.ones((ny, nz), np.bool_)
+    if with_sign:
+        for j in prange(ny):
+            for k in range(nz):
+                valid_x[j, k] = ((np.int64(wx[nx - 1, j, k]) + over_x[j, k]) & 255) == 0
     for i in prange(nx):
+        valid_y = np.ones(nz, np.bool_)
         if with_sign:
             for j in range(1, ny):  # cumulative sum along y within this x-plane
                 for k in range(nz):
                     wy[i, j, k] += wy[i, j - 1, k]
+            for k in range(nz):
+                valid_y[k] = ((np.int64(wy[i, ny - 1, k]) + over_y[i, k]) & 255) == 0
+        n_abstained = 0
         for j in range(ny):
             inside_z = 0
             total_z = 0
             if with_sign:
+                total_z = np.int64(over_z[i, j])
                 for k in range(nz):
                     total_z += wz[i, j, k]
+            vz = total_z == 0
             for k in range(nz):
                 d = min(math.sqrt(dist[i, j, k]) * h, band)
                 if with_sign:
                     inside_z += wz[i, j, k]
                     gx, gy, gz = wx[i, j, k] != 0, wy[i, j, k] != 0, inside_z != 0
-                    vx, vy, vz = wx[nx - 1, j, k] == 0, wy[i, ny - 1, k] == 0, total_z == 0
+                    vx, vy = valid_x[j, k], valid_y[k]
                     yes = (vx & gx) + (vy & gy) + (vz & gz)
                     no = (vx & (not gx)) + (vy & (not gy)) + (vz & (not gz))
+                    weak = (yes + no < 3) | (yes * no > 0)
+                    n_abstained += not (vx & vy & vz)
                     if yes > no or (yes == no and gx + gy + gz >= 2):
                         d = -d
-                    abstained[i] += not (vx & vy & vz)
-                    wz[i, j, k] = (yes + no < 3) | (yes * no > 0)  # already summed: reuse
+                    wz[i, j, k] = weak  # already summed: reuse
                 dist[i, j, k] = d
+        abstained[i] = n_abstained
     return abstained.sum()
 
 
@@ -559,6 +635,71 @@ def _settle_far_regions(values: np.ndarray, weak: np.ndarray, band: float) -> No
 # ---------------------------------------------------------------------------------------------
 # driver
 # ---------------------------------------------------------------------------------------------
+def _raster(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    offset: np.ndarray,
+    frame: tuple[int, int, int],
+    lo: np.ndarray,
+    shape: tuple[int, int, int],
+    voxel: float,
+    band: float,
+    with_sign: bool,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Distance (mm, clamped to the band), signed by the vote if ``with_sign``, on the sub-box
+    of ``shape`` samples starting at index ``lo`` of the frame box (offset, frame).
+
+    Works in the frame's index units (vertices as ``x / voxel - offset``: the frame fixes the
+    float arithmetic, so a sample's value does not depend on the sub-box it is computed in),
+    keeps squared distances in float32 (relative error 3e-8 in the distance) and writes the
+    result in place of them. Returns the values, the weak-vote mask (see :func:`_finish`),
+    the number of samples with an abstaining ray and, on a strict sub-box, the number of far
+    samples with a weak vote (0 on the frame itself). No far-region step.
+    """
+    V = np.ascontiguousarray(vertices / voxel - np.asarray(offset, dtype=np.float64))
+    F = np.ascontiguousarray(faces, dtype=np.int64)
+    b = band / voxel
+    lo = np.asarray(lo, dtype=np.int64).reshape(3)
+    shp = np.asarray(shape, dtype=np.int64)
+    t = V[F]
+    t_min, t_max = t.min(axis=1), t.max(axis=1)
+    tri_lo = np.maximum(np.ceil(t_min - b) - lo, 0.0)  # box indices
+    tri_hi = np.minimum(np.floor(t_max + b) - lo, shp - 1.0)
+    # a crossing along x may land one sample past the box: bin one index wider
+    lo_i = np.clip(tri_lo[:, 0] - 1, 0, shp[0] - 1).astype(np.int64)
+    hi_i = np.clip(tri_hi[:, 0] + 1, 0, shp[0] - 1).astype(np.int64)
+    hit = np.all(tri_hi >= tri_lo, axis=1)
+    if with_sign:
+        # a triangle outside the box still crosses the box's rays along an axis where its
+        # projection meets the box's footprint (across the other two axes); only those count
+        meets = (np.floor(t_max) - lo >= 0) & (np.ceil(t_min) - lo <= shp - 1)
+        hit |= meets.sum(axis=1) >= 2
+    bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
+    tris = np.flatnonzero(hit)[tris]
+    dist = np.full(int(np.prod(shp)), b * b, dtype=np.float32)
+    if with_sign:
+        wind = np.zeros((3, dist.size), dtype=np.int8)
+        # per ray: the crossings beyond the box's high end (their sum completes the total)
+        over = [np.zeros((shp[p], shp[q]), dtype=np.int8) for p, q in ((1, 2), (0, 2), (0, 1))]
+    else:
+        wind = np.zeros((3, 1), dtype=np.int8)
+        over = [np.zeros((1, 1), dtype=np.int8)] * 3
+    frm = np.asarray(frame, dtype=np.int64)
+    _rasterise(V, F, bounds, ptr, tris, frm, lo, shp, b, dist, wind,
+               *(o.reshape(-1) for o in over), with_sign)  # fmt: skip
+    dist = dist.reshape(shape)
+    if with_sign:
+        wx, wy, wz = (w.reshape(shape) for w in wind)
+        _sum_along_x(wx)
+    else:
+        wx = wy = wz = np.zeros((1, 1, 1), dtype=np.int8)
+    abstained = _finish(dist, wx, wy, wz, *over, float(voxel), np.float32(band), with_sign)
+    weak_far = 0
+    if with_sign and (np.any(lo != 0) or np.any(shp != frm)):  # a strict sub-box
+        weak_far = _count_weak_far(wz, dist, np.float32(band))
+    return dist, wz.view(np.bool_), int(abstained), int(weak_far)
+
+
 def _distance_and_sign(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -568,41 +709,13 @@ def _distance_and_sign(
     band: float,
     with_sign: bool,
 ) -> np.ndarray:
-    """Distance (mm, clamped to the band) on the box (offset, shape), signed if ``with_sign``.
-
-    Works in index units (vertices as ``x / voxel - offset``), keeps squared distances in
-    float32 (relative error 3e-8 in the distance) and writes the result in place of them.
-    """
-    V = np.ascontiguousarray(vertices / voxel - np.asarray(offset, dtype=np.float64))
-    F = np.ascontiguousarray(faces, dtype=np.int64)
-    b = band / voxel
-    shp = np.asarray(shape, dtype=np.int64)
-    t = V[F]
-    tri_lo = np.maximum(np.ceil(t.min(axis=1) - b), 0.0)
-    tri_hi = np.minimum(np.floor(t.max(axis=1) + b), shp - 1.0)
-    # a crossing along x may land one sample past the box: bin one index wider
-    lo_i = np.clip(tri_lo[:, 0] - 1, 0, shp[0] - 1).astype(np.int64)
-    hi_i = np.clip(tri_hi[:, 0] + 1, 0, shp[0] - 1).astype(np.int64)
-    hit = np.all(tri_hi >= tri_lo, axis=1)
-    if with_sign:
-        hit[:] = True  # a triangle outside the box may still cross its rays
-    bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
-    tris = np.flatnonzero(hit)[tris]
-    dist = np.full(int(np.prod(shp)), b * b, dtype=np.float32)
-    if with_sign:
-        wind = np.zeros((3, dist.size), dtype=np.int8)
-    else:
-        wind = np.zeros((3, 1), dtype=np.int8)
-    _rasterise(V, F, bounds, ptr, tris, shp, b, dist, wind, with_sign)
-    dist = dist.reshape(shape)
-    if with_sign:
-        wx, wy, wz = (w.reshape(shape) for w in wind)
-        _sum_along_x(wx)
-    else:
-        wx = wy = wz = np.zeros((1, 1, 1), dtype=np.int8)
-    abstained = _finish(dist, wx, wy, wz, float(voxel), np.float32(band), with_sign)
+    """Distance (mm, clamped to the band) on the box (offset, shape), signed if ``with_sign``,
+    with the far-region step when some ray abstained."""
+    dist, weak, abstained, _ = _raster(
+        vertices, faces, offset, shape, np.zeros(3, np.int64), shape, voxel, band, with_sign
+    )
     if abstained:  # the mesh has holes: let the far regions outvote streaks of wrong signs
-        _settle_far_regions(dist, wz.view(np.bool_), band)
+        _settle_far_regions(dist, weak, band)
     return dist
 
 
@@ -637,14 +750,40 @@ def unsigned_distance(
     )
 
 
+def _validate_box(box, path) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """``box`` as (offset int64 (3,), shape (3 ints >= 1)) or a ParameterError saying why."""
+    try:
+        offset, shape = box
+        offset = np.asarray(offset)
+        shape = np.asarray(shape)
+    except (TypeError, ValueError):
+        raise ParameterError(
+            f"box must be (offset, shape), two triples of lattice indices, got {box!r}", path
+        ) from None
+    for name, a in (("offset", offset), ("shape", shape)):
+        ok = a.shape == (3,) and a.dtype.kind in "iuf"
+        if not (ok and np.all(np.isfinite(a)) and np.all(a == np.round(a))):
+            raise ParameterError(f"box {name} must be three integers, got {a.tolist()}", path)
+    shape_t = tuple(int(s) for s in shape)
+    if min(shape_t) < 1:
+        raise ParameterError(f"box shape must be three positive sizes, got {shape_t}", path)
+    return offset.astype(np.int64), shape_t  # type: ignore[return-value]
+
+
 def mesh_to_levelset(
-    mesh: Mesh, voxel: float, band: float | None = None, *, path: str | Path | None = None
+    mesh: Mesh,
+    voxel: float,
+    band: float | None = None,
+    *,
+    box: tuple | None = None,
+    path: str | Path | None = None,
 ) -> LevelSet:
     """Narrow-band signed distance field (mm, negative inside) of a triangle mesh.
 
     The box is the bounds of the mesh's (used) vertices grown by ``band`` + 1 voxel, on the
-    world lattice ``x = (offset + ijk) * voxel``. Values are the exact Euclidean distance to
-    the cleaned triangles (below) within the band, ±band beyond it; float32.
+    world lattice ``x = (offset + ijk) * voxel``, or the index box ``box``. Values are the
+    exact Euclidean distance to the cleaned triangles (below) within the band, ±band beyond
+    it; float32.
 
     The sign is made robust for real segmentation meshes (small holes, duplicate faces,
     several shells, inconsistent orientation) in five steps:
@@ -672,30 +811,54 @@ def mesh_to_levelset(
        region has one sign: samples with a weak vote (an abstention or a split) take the sign
        of ≥ 90 % of the region's unanimous samples. Unanimous samples are never changed.
 
+    **Sub-box** (``box`` given). Only the box is computed, and every value (the sign
+    included) is bit-identical to computing on the mesh's box and cropping (``resize``);
+    samples of the box outside the mesh's box are background (+band). The arithmetic is done
+    in the mesh box's index frame, so distances are the same floating-point operations (the
+    distance loop's padding to whole vectors is laid out on the mesh box's columns before it
+    is cut to the box); along each axis, the crossings before the box land on its first
+    sample and those beyond it are summed per ray into the ray's total, so winding numbers
+    and abstentions are those of the whole rays; triangles whose projection misses the box's
+    footprint along an axis are skipped for that axis. Step 5 needs the far regions of the
+    whole box, which a sub-box cuts: when the box holds a far sample with a weak vote (only
+    possible for meshes with holes or unrepairable edges, and only where their rays reach
+    the box), the field is computed on the mesh's box and cropped instead — exact, but with
+    the cost of the whole mesh. Otherwise step 5 cannot change any sample of the box, so it
+    is skipped. The cost is that of the box plus one pass over the triangles.
+
     Known limits: holes wider than about twice the band can leave wrong signs along the rays
     through them where those rays also decide the vote; where shells overlap, the buried
     parts of their surfaces still count in the distance, so samples next to them are inside
     with |value| < band (the sign is right; union separate level sets for a clean field).
+    Winding numbers are counted modulo 256 (int8) along x and y: more than 127 nested layers
+    along one ray would be miscounted.
 
     Parameters
     ----------
     mesh : triangle mesh, mm.
     voxel : lattice spacing h, mm (> 0).
     band : narrow-band half-width, mm (> 0); default 3 voxels.
+    box : (offset, shape), a lattice index box (sample ``[i, j, k]`` at
+        ``(offset + (i, j, k)) * voxel``) to compute on instead of the mesh's box; it may
+        reach beyond the mesh's box (background there) or miss it entirely.
     path : the mesh's file name, used in error messages.
 
     Returns
     -------
-    LevelSet with ``voxel`` and ``band`` as given.
+    LevelSet with ``voxel`` and ``band`` as given, on the mesh's box or on ``box``.
 
     Raises
     ------
-    ParameterError : voxel or band not a positive number.
+    ParameterError : voxel or band not a positive number; box not two integer triples or
+        with a size below 1.
     InputError : no triangles, face indices out of range, NaN/infinite coordinates, or every
         face degenerate.
-    ResourceError : the grid would not fit in memory (the message gives GiB).
+    ResourceError : the grid would not fit in memory (the message gives GiB); with ``box``,
+        the box's grid, or the mesh's grid when holes force the exact fallback above.
     """
     voxel, band = _validate(mesh, voxel, band, path)
+    if box is not None:
+        box_offset, box_shape = _validate_box(box, path)
     v, f = _clean_for_sign(mesh)
     if len(f) == 0:
         raise InputError("every triangle of the mesh is degenerate or cancelled", path)
@@ -703,6 +866,40 @@ def mesh_to_levelset(
     used[f.reshape(-1)] = True
     used = v[used]
     offset, shape = index_box(used.min(axis=0), used.max(axis=0), voxel, pad_mm=band + voxel)
-    _check_memory(shape, path)
-    values = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
-    return LevelSet(values, offset, voxel, band)
+    if box is None:
+        _check_memory(shape, path)
+        values = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+        return LevelSet(values, offset, voxel, band)
+
+    _check_memory(box_shape, path)
+    end = offset + np.asarray(shape)
+    lo = np.maximum(box_offset, offset)  # the part of the box inside the mesh's box
+    hi = np.minimum(box_offset + np.asarray(box_shape), end)
+    if np.any(hi <= lo):  # no sample of the box is within the band or inside
+        return LevelSet(np.full(box_shape, band, dtype=np.float32), box_offset, voxel, band)
+    part = tuple(int(s) for s in hi - lo)
+    if np.array_equal(lo, offset) and np.array_equal(hi, end):
+        values = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+    else:
+        values, _, _, weak_far = _raster(
+            v, f, offset, shape, lo - offset, part, voxel, band, with_sign=True
+        )
+        if weak_far:  # their sign depends on far regions beyond the box: compute them whole
+            del values
+            try:
+                check_grid_memory(shape)
+            except ResourceError as err:
+                raise ResourceError(
+                    "the mesh has holes whose rays reach the box, so its sign needs the "
+                    f"whole mesh's grid: {err}",
+                    path,
+                ) from None
+            whole = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+            sl = tuple(slice(a, b) for a, b in zip(lo - offset, hi - offset, strict=True))
+            values = whole[sl].copy()  # so that the whole grid is freed
+            del whole
+    if part == box_shape:
+        return LevelSet(values, box_offset, voxel, band)
+    out = np.full(box_shape, band, dtype=np.float32)
+    out[tuple(slice(a, b) for a, b in zip(lo - box_offset, hi - box_offset, strict=True))] = values
+    return LevelSet(out, box_offset, voxel, band)

@@ -60,21 +60,30 @@ def load_bone_mesh(p: dict):
 
 
 def bone_levelset(p: dict, mesh) -> LevelSet:
-    """The bone's level set around the ROI cylinder (the ROI plus a corridor margin)."""
+    """The bone's level set around the ROI cylinder (the ROI plus a corridor margin).
+
+    A mesh is rasterised on that box only (bit-identical to rasterising the whole bone and
+    cropping, see :func:`~..kernel.mesh_to_volume.mesh_to_levelset`); a label volume is
+    converted whole and cropped.
+    """
     cyl = Cylinder(**p["roi"])
     voxel = p["voxel"]
+    lo, hi = cyl.bounds()
+    lo, hi = lo - BONE_MARGIN_MM, hi + BONE_MARGIN_MM
     if mesh is not None:
+        from ..kernel.levelset import DEFAULT_BAND_VOXELS, index_box, validate_voxel
         from ..kernel.mesh_to_volume import mesh_to_levelset
 
-        ls = mesh_to_levelset(mesh, voxel, path=p["mesh"])
-    else:
-        from ..design.label_volume import label_volume_to_levelset
+        h = validate_voxel(voxel)
+        band = DEFAULT_BAND_VOXELS * h  # mesh_to_levelset's default band
+        keep = index_box(lo, hi, h, pad_mm=band + h)  # the box of LevelSet.around(lo, hi, h, band)
+        return mesh_to_levelset(mesh, h, band, box=keep, path=p["mesh"])
+    from ..design.label_volume import label_volume_to_levelset
 
-        ls = label_volume_to_levelset(
-            p["volume"], labels=p["labels"], threshold=p["threshold"], voxel=voxel
-        )
-    lo, hi = cyl.bounds()
-    keep = LevelSet.around(lo - BONE_MARGIN_MM, hi + BONE_MARGIN_MM, voxel, ls.band)
+    ls = label_volume_to_levelset(
+        p["volume"], labels=p["labels"], threshold=p["threshold"], voxel=voxel
+    )
+    keep = LevelSet.around(lo, hi, voxel, ls.band)
     return resize(ls, keep.offset, keep.shape)
 
 
