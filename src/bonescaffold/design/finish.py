@@ -47,11 +47,7 @@ def min_fragment(voxel: float) -> float:
 
 def _inside_box(ls: LevelSet, below: float = 0.0) -> Box | None:
     """Index bounds of the samples with value < ``below`` (default: the inside), or None."""
-    ijk = np.nonzero(ls.values < below)
-    if len(ijk[0]) == 0:
-        return None
-    lo = np.array([a.min() for a in ijk], dtype=np.int64) + ls.offset
-    return lo, np.array([a.max() for a in ijk], dtype=np.int64) + ls.offset + 1
+    return ls.index_bounds(below)
 
 
 def _join(boxes: list[Box | None]) -> Box | None:

@@ -52,42 +52,12 @@ class PoreStats:
 
 
 # boxes and masks ------------------------------------------------------------------------------
-@njit(cache=True)
-def _inside_index_box(values):  # pragma: no cover - jitted
-    """(lo, hi) array indices (inclusive) of the samples < 0; hi[0] = -1 when there are none."""
-    nx, ny, nz = values.shape
-    lo = np.array([nx, ny, nz], dtype=np.int64)
-    hi = np.array([-1, -1, -1], dtype=np.int64)
-    for i in range(nx):
-        for j in range(ny):
-            row = values[i, j]
-            k0 = -1
-            for k in range(nz):
-                if row[k] < 0:
-                    k0 = k
-                    break
-            if k0 < 0:
-                continue
-            k1 = k0
-            for k in range(nz - 1, k0 - 1, -1):
-                if row[k] < 0:
-                    k1 = k
-                    break
-            lo[0] = min(lo[0], i)
-            hi[0] = max(hi[0], i)
-            lo[1] = min(lo[1], j)
-            hi[1] = max(hi[1], j)
-            lo[2] = min(lo[2], k0)
-            hi[2] = max(hi[2], k1)
-    return lo, hi
-
-
 def _inside_box(ls: LevelSet, pad: int) -> tuple[np.ndarray, tuple[int, int, int]] | None:
     """Lattice index box (offset, shape) of the inside samples grown by ``pad`` samples."""
-    lo, hi = _inside_index_box(ls.values)
-    if hi[0] < 0:
+    b = ls.index_bounds()
+    if b is None:
         return None
-    return ls.offset + lo - pad, tuple(int(n) for n in hi - lo + 1 + 2 * pad)
+    return b[0] - pad, tuple(int(n) for n in b[1] - b[0] + 2 * pad)
 
 
 def _overlap(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]):

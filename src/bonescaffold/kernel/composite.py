@@ -12,8 +12,37 @@ from __future__ import annotations
 from functools import reduce
 
 import numpy as np
+from numba import njit, prange
 
 from .levelset import LevelSet, overlap_slices, resize
+
+_MIN, _MAX, _MAX_NEG = 0, 1, 2
+
+
+@njit(cache=True, parallel=True)
+def _combine(out, b, op, band):  # pragma: no cover - jitted
+    """out = clamp(op(out, b), ±band) in place: op min, max or max(out, −b); one pass."""
+    nx, ny, nz = out.shape
+    for i in prange(nx):
+        for j in range(ny):
+            o = out[i, j]
+            r = b[i, j]
+            for k in range(nz):
+                x = o[k]
+                y = r[k]
+                if op == _MAX_NEG:
+                    y = -y
+                if op == _MIN:
+                    v = x if x < y else y
+                else:
+                    v = x if x > y else y
+                o[k] = min(max(v, -band), band)
+
+
+def _into(out: LevelSet, b: LevelSet, op: int, band: float) -> None:
+    sl = overlap_slices(out, b)
+    if sl is not None:
+        _combine(out.values[sl[0]], b.values[sl[1]], op, np.float32(band))
 
 
 def _common_band(a: LevelSet, b: LevelSet) -> float:
@@ -26,10 +55,8 @@ def union(a: LevelSet, b: LevelSet) -> LevelSet:
     hi = np.maximum(a.offset + a.shape, b.offset + b.shape)
     band = _common_band(a, b)
     out = resize(a, lo, tuple(int(x) for x in hi - lo))
-    sl = overlap_slices(out, b)
-    assert sl is not None  # out contains b by construction
-    np.minimum(out.values[sl[0]], b.values[sl[1]], out=out.values[sl[0]])
-    if band < out.band:
+    _into(out, b, _MIN, band)
+    if band < out.band:  # (samples outside b's box still carry a's wider band)
         np.clip(out.values, -band, band, out=out.values)
     out.band = band
     return out
@@ -44,10 +71,7 @@ def union_all(grids: list[LevelSet]) -> LevelSet:
     band = min(g.band for g in grids)
     out = LevelSet.empty(lo, tuple(int(x) for x in hi - lo), grids[0].voxel, band)
     for g in grids:
-        sl = overlap_slices(out, g)
-        assert sl is not None
-        np.minimum(out.values[sl[0]], g.values[sl[1]], out=out.values[sl[0]])
-    np.clip(out.values, -band, band, out=out.values)
+        _into(out, g, _MIN, band)
     return out
 
 
@@ -69,9 +93,7 @@ def difference(a: LevelSet, b: LevelSet) -> LevelSet:
     """A − B = max(a, −b). The result keeps a's box."""
     band = _common_band(a, b)
     out = a.copy()
-    sl = overlap_slices(a, b)
-    if sl is not None:
-        np.maximum(out.values[sl[0]], -b.values[sl[1]], out=out.values[sl[0]])
+    _into(out, b, _MAX_NEG, band)
     if band < out.band:
         np.clip(out.values, -band, band, out=out.values)
     out.band = band

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import psutil
+from numba import njit
 
 from ..errors import ParameterError, ResourceError
 
@@ -25,6 +26,40 @@ DTYPE = np.float32
 DEFAULT_BAND_VOXELS = 3.0
 #: a single grid may take at most this share of the memory that is available now
 MAX_GRID_SHARE_OF_RAM = 0.25
+
+
+@njit(cache=True)
+def index_bounds_below(values, level):  # pragma: no cover - jitted
+    """(lo, hi) array indices (inclusive) of the samples < ``level``; hi[0] = -1 if none.
+
+    One pass over the rows, stopping at the first and last hit of each (np.nonzero would
+    allocate index arrays as large as the inside).
+    """
+    nx, ny, nz = values.shape
+    lo = np.array([nx, ny, nz], dtype=np.int64)
+    hi = np.array([-1, -1, -1], dtype=np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            row = values[i, j]
+            k0 = -1
+            for k in range(nz):
+                if row[k] < level:
+                    k0 = k
+                    break
+            if k0 < 0:
+                continue
+            k1 = k0
+            for k in range(nz - 1, k0 - 1, -1):
+                if row[k] < level:
+                    k1 = k
+                    break
+            lo[0] = min(lo[0], i)
+            hi[0] = max(hi[0], i)
+            lo[1] = min(lo[1], j)
+            hi[1] = max(hi[1], j)
+            lo[2] = min(lo[2], k0)
+            hi[2] = max(hi[2], k1)
+    return lo, hi
 
 
 def validate_voxel(voxel: float) -> float:
@@ -160,14 +195,20 @@ class LevelSet:
         """True when no sample is inside (the solid has no volume at this resolution)."""
         return not bool((self.values < 0).any())
 
+    def index_bounds(self, below: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """Lattice index bounds [lo, hi) of the samples with value < ``below`` (default: the
+        inside), or None when there are none."""
+        lo, hi = index_bounds_below(self.values, DTYPE(below))
+        if hi[0] < 0:
+            return None
+        return lo + self.offset, hi + 1 + self.offset
+
     def inside_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """World box (mm) of the samples that are inside, or None when empty."""
-        ijk = np.nonzero(self.values < 0)
-        if len(ijk[0]) == 0:
+        b = self.index_bounds()
+        if b is None:
             return None
-        lo = np.array([a.min() for a in ijk]) + self.offset
-        hi = np.array([a.max() for a in ijk]) + self.offset
-        return lo * self.voxel, hi * self.voxel
+        return b[0] * self.voxel, (b[1] - 1) * self.voxel
 
     def __repr__(self) -> str:
         return (
