@@ -34,6 +34,7 @@ class FinishedBody:
     cleared: LevelSet  # the solid before specks were dropped
     body: LevelSet  # the input body
     body_box: Box | None  # index bounds of the body's inside samples
+    crop: Box  # the box body ∪ plates was cropped to before the clearance
     flanges: tuple[Flange, ...]
     clearance_mm: float
     min_fragment_mm3: float
@@ -104,20 +105,25 @@ def finish_body(
     )
     body_box = prev.body_box if same_base else _inside_box(body)
     crop = _crop_box(body, body_box, plates)
+
+    def done(solid: LevelSet, cleared: LevelSet, patched: Box | None = None) -> FinishedBody:
+        return FinishedBody(
+            solid, region, cleared, body, body_box, crop, tuple(flanges), clearance_mm, frag,
+            patched,
+        )  # fmt: skip
+
     if not same_base:
-        fused = _fused_on(body, plates, crop, crop)
-        cleared = apply_clearance(fused, clearance_mm)
+        cleared = apply_clearance(_fused_on(body, plates, crop, crop), clearance_mm)
         small, _ = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
         solid = cleared.copy()
         solid.values[small] = np.float32(solid.band)
-        return FinishedBody(
-            solid, region, cleared, body, body_box, tuple(flanges), clearance_mm, frag
-        )
+        return done(solid, cleared)
     assert prev is not None
-    return _patch(prev, body, flanges, plates, crop, region, body_box)
+    return done(*_patch(prev, body, flanges, plates, crop))
 
 
-def _patch(prev, body, flanges, plates, crop, region, body_box) -> FinishedBody:
+def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
+    """(solid, cleared, patched box) for new flanges on the body of ``prev``."""
     old = {id(f): f for f in prev.flanges}
     new = {id(f): f for f in flanges}
     changed = [f for k, f in old.items() if k not in new] + [
@@ -125,31 +131,23 @@ def _patch(prev, body, flanges, plates, crop, region, body_box) -> FinishedBody:
     ]
     h = body.voxel
     # the cleared grid's box: the crop box grown as the clearance's rebuild grows it
-    grow = np.asarray(prev.cleared.offset) - _crop_of(prev)[0]
+    grow = prev.cleared.offset - prev.crop[0]
     out_box = (crop[0] + grow, crop[1] - grow)
     out_shape = tuple(int(x) for x in out_box[1] - out_box[0])
     cleared = resize(prev.cleared, out_box[0], out_shape)
     solid = resize(prev.solid, out_box[0], out_shape)
-    if not changed:
-        return FinishedBody(
-            solid, region, cleared, body, body_box, tuple(flanges), prev.clearance_mm,
-            prev.min_fragment_mm3,
-        )  # fmt: skip
+    # a plate differs from the background only where its value is below the band
+    dirty = _join([_inside_box(f.plate, f.plate.band) for f in changed])
+    if dirty is None:  # no flange changed, or only plates that are background everywhere
+        return solid, cleared, None
     # samples whose cleared value can change: within the rebuild's reach of a changed plate.
     # Where the crop box moved, the samples entering or leaving it are far-field (the crop
     # keeps the band + 2 samples around the inside), so they hold the background either way.
     reach = int(np.ceil((prev.cleared.band + abs(prev.clearance_mm)) / h)) + 3
-    # a plate differs from the background only where its value is below the band
-    dirty = _join([_inside_box(f.plate, f.plate.band) for f in changed])
-    if dirty is None:  # plates entirely background: nothing changes
-        dirty = (out_box[0], out_box[0])
     r_lo = np.maximum(dirty[0] - reach, out_box[0])
     r_hi = np.minimum(dirty[1] + reach, out_box[1])
     if np.any(r_hi <= r_lo):
-        return FinishedBody(
-            solid, region, cleared, body, body_box, tuple(flanges), prev.clearance_mm,
-            prev.min_fragment_mm3,
-        )  # fmt: skip
+        return solid, cleared, None
     src = (r_lo - reach, r_hi + reach)
     r_shape = tuple(int(x) for x in r_hi - r_lo)
     win = apply_clearance(_fused_on(body, plates, crop, src), prev.clearance_mm, (r_lo, r_shape))
@@ -164,11 +162,4 @@ def _patch(prev, body, flanges, plates, crop, region, body_box) -> FinishedBody:
     small, _ = small_component_mask(cleared.values < 0, n_min, (s_lo, s_hi))
     ssl = tuple(slice(int(a), int(b)) for a, b in zip(s_lo, s_hi, strict=True))
     solid.values[ssl] = np.where(small[ssl], np.float32(solid.band), cleared.values[ssl])
-    return FinishedBody(
-        solid, region, cleared, body, body_box, tuple(flanges), prev.clearance_mm,
-        prev.min_fragment_mm3, patched=(r_lo, r_hi),
-    )  # fmt: skip
-
-
-def _crop_of(fb: FinishedBody) -> Box:
-    return _crop_box(fb.body, fb.body_box, [f.plate for f in fb.flanges])
+    return solid, cleared, (r_lo, r_hi)
