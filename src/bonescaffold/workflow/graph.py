@@ -22,7 +22,7 @@ from typing import Any
 from ..atomic import atomic_open
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 #: share of the machine's RAM the in-memory results may hold before old ones are dropped
 MEMORY_SHARE = 0.4
 
@@ -40,7 +40,7 @@ def result_nbytes(obj: Any, _seen: set[int] | None = None) -> int:
     if isinstance(obj, (list, tuple)):
         return sum(result_nbytes(v, seen) for v in obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return sum(result_nbytes(getattr(obj, f.name), seen) for f in dataclasses.fields(obj))
+        return sum(result_nbytes(getattr(obj, f.name, None), seen) for f in dataclasses.fields(obj))
     if hasattr(obj, "__dict__"):
         return sum(result_nbytes(v, seen) for v in vars(obj).values())
     return 0
