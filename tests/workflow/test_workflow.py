@@ -233,8 +233,13 @@ def test_report_schema_and_files(porous_run):
 
 def test_architecture_edit_reruns_only_porous(porous_run):
     wf = porous_run[0]
+    wf.get("solid_meshes")  # (the output writer reads the per-body meshes, not the collection)
     pp = wf.recipe.porous["a"].model_copy(update={"architecture": "schwarz-p", "cell_size": 7.0})
     wf2 = wf.edit(wf.recipe.model_copy(update={"porous": {"a": pp}}))
     wf2.get("evaluation")
     wf2.get("solid_meshes")
     assert set(wf2.graph.ran) == {"porous_a", "porous_mesh_a", "evaluation_a", "evaluation"}
+    # the new mesh is checked when the outputs are written; the unchanged ones are not again
+    wf2.get("check_porous_mesh_a")
+    wf2.get("check_solid_mesh_a")
+    assert "check_porous_mesh_a" in wf2.graph.ran and "check_solid_mesh_a" not in wf2.graph.ran

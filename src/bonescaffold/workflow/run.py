@@ -90,7 +90,6 @@ class Workflow:
 
 def write_outputs(wf: Workflow, out: Path, *, sections: bool = True) -> dict:
     """Compute what is missing and write the output folder; returns the report dict."""
-    from ..mesh.check import check_mesh
     from ..mesh.io import write_mesh
 
     out = Path(out)
@@ -100,19 +99,20 @@ def write_outputs(wf: Workflow, out: Path, *, sections: bool = True) -> dict:
     bodies = wf.get("bodies")
     solids = wf.get("solids")
     ins = wf.get("insertion")
-    named = {"bone": wf.get("bone_out_mesh")}
-    named.update({f"solid_{k}": m for k, m in wf.get("solid_meshes").items()})
+    # file stem -> the stage that makes the mesh; its check is a stage too (cached with it)
+    stage_of = {"bone": "bone_out_mesh", **{f"solid_{b}": f"solid_mesh_{b}" for b in r.bodies}}
     porous = {b: r.porous[b].architecture for b in r.bodies if b in r.porous}
     for b, arch in porous.items():
-        named[f"porous_{b}_{arch}"] = wf.get(f"porous_mesh_{b}")
+        stage_of[f"porous_{b}_{arch}"] = f"porous_mesh_{b}"
+    named = {stem: wf.get(st) for stem, st in stage_of.items()}
     evaluation = wf.get("evaluation") if porous else {}
     fmts = ["stl", "3mf"] if r.export.format == "both" else [r.export.format]
     reports = {}
     for stem, mesh in named.items():
-        rep = check_mesh(mesh)
-        if not rep.printable:  # never hand the printing lab a mesh we cannot vouch for
+        rep = wf.get(f"check_{stage_of[stem]}")
+        if not rep["printable"]:  # never hand the printing lab a mesh we cannot vouch for
             raise BonescaffoldError(f"internal error: {stem} mesh failed the printability check")
-        reports[stem] = rep.to_dict()
+        reports[stem] = rep
         for fmt in fmts:
             write_mesh(mesh, out / f"{stem}.{fmt}", protect=protect)
     doc = {

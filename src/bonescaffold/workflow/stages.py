@@ -173,6 +173,13 @@ def mesh_solid_stage(p: dict, finished: FinishedBody):
     return _mesh(finished.solid, p)
 
 
+def check_stage(p: dict, mesh) -> dict:
+    """The printability checker's report (its stable keys) of one output mesh."""
+    from ..mesh.check import check_mesh
+
+    return check_mesh(mesh).to_dict()
+
+
 def collect_stage(p: dict, *results) -> dict:
     """The per-body results of one kind as a dict by body name."""
     return dict(zip(p["bodies"], results, strict=True))
@@ -420,4 +427,7 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 collect_stage,
             )
         )
+    outputs = ["bone_out_mesh", *(f"solid_mesh_{b}" for b in bodies)]
+    outputs += [f"porous_mesh_{b}" for b in porous_bodies]
+    stages += [Stage(f"check_{m}", (m,), lambda r: {}, check_stage) for m in outputs]
     return {s.name: s for s in stages}
