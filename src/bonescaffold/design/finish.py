@@ -77,9 +77,11 @@ def _fused_on(body: LevelSet, plates: list[LevelSet], crop: Box, box: Box) -> Le
     """(body ∪ plates) cropped to ``crop``, on index box ``box`` (background outside crop)."""
     lo, hi = np.maximum(box[0], crop[0]), np.minimum(box[1], crop[1])
     shape = tuple(int(x) for x in np.maximum(hi - lo, 1))
-    parts = [resize(g, lo, shape) for g in [body, *plates]]
-    fused = composite.union_all(parts) if len(parts) > 1 else parts[0]
-    return resize(fused, box[0], tuple(int(x) for x in box[1] - box[0]))
+    fused = composite.union_all([body, *plates], box=(lo, shape))
+    full = tuple(int(x) for x in box[1] - box[0])
+    if shape == full and np.array_equal(lo, box[0]):
+        return fused
+    return resize(fused, box[0], full)
 
 
 def finish_body(

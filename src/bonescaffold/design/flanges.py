@@ -128,7 +128,7 @@ class Support:
 
     def box(self, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
         """The union on one index box (background +band where no part reaches)."""
-        return composite.union_all([resize(p, offset, shape) for p in self.parts])
+        return composite.union_all(list(self.parts), box=(offset, shape))
 
 
 def support_surface(bone: LevelSet, *solids: LevelSet) -> Support:

@@ -62,14 +62,23 @@ def union(a: LevelSet, b: LevelSet) -> LevelSet:
     return out
 
 
-def union_all(grids: list[LevelSet]) -> LevelSet:
-    """Union of several level sets (one allocation for the result box)."""
+def union_all(
+    grids: list[LevelSet], box: tuple[np.ndarray, tuple[int, int, int]] | None = None
+) -> LevelSet:
+    """Union of several level sets (one allocation for the result box).
+
+    ``box``: (offset, shape) to compute on instead of the grids' bounding box (what falls
+    outside it is cut away), e.g. a small window of a few large grids.
+    """
     if not grids:
         raise ValueError("union_all needs at least one level set")
-    lo = np.min([g.offset for g in grids], axis=0)
-    hi = np.max([g.offset + g.shape for g in grids], axis=0)
+    if box is None:
+        lo = np.min([g.offset for g in grids], axis=0)
+        shape = tuple(int(x) for x in np.max([g.offset + g.shape for g in grids], axis=0) - lo)
+    else:
+        lo, shape = np.asarray(box[0], dtype=np.int64), tuple(int(x) for x in box[1])
     band = min(g.band for g in grids)
-    out = LevelSet.empty(lo, tuple(int(x) for x in hi - lo), grids[0].voxel, band)
+    out = LevelSet.empty(lo, shape, grids[0].voxel, band)
     for g in grids:
         _into(out, g, _MIN, band)
     return out
