@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from matplotlib.path import Path as MplPath
 
-from bonescaffold.cases.phantom import malunited_femur
 from bonescaffold.design import cavity_fill as cf
 from bonescaffold.design.frame import Cylinder
 
@@ -125,16 +124,6 @@ def test_hull_motion_bounds_the_field_difference():
 
 # the cavity fill on the phantom --------------------------------------------------------------
 VOXEL = 0.5
-
-
-@pytest.fixture(scope="module")
-def case():
-    return malunited_femur(seed=0)
-
-
-@pytest.fixture(scope="module")
-def cyl(case):
-    return Cylinder(p0=tuple(case.roi_p0), p1=tuple(case.roi_p1), radius=case.roi_radius)
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from bonescaffold.cases.phantom import malunited_femur
 from bonescaffold.design import approach, cavity_fill, clearance, flanges, roi, split
 from bonescaffold.design.frame import Cylinder, approach_direction
 from bonescaffold.errors import ParameterError
@@ -14,16 +13,6 @@ from bonescaffold.kernel.filter import rebuild
 H = 0.5  # mm: coarse enough for CI, fine enough that the phantom's ridge and island resolve
 #: "insertable": at most this many voxels of overlap anywhere along the path
 TOL_VOXELS = 4
-
-
-@pytest.fixture(scope="module")
-def case():
-    return malunited_femur(seed=0)
-
-
-@pytest.fixture(scope="module")
-def cyl(case):
-    return Cylinder(p0=tuple(case.roi_p0), p1=tuple(case.roi_p1), radius=case.roi_radius)
 
 
 @pytest.fixture(scope="module")
