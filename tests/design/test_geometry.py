@@ -135,7 +135,7 @@ def test_two_bodies(bone, envelope, cyl):
     # the reverse order is not guaranteed: the statement must mean something, so check it's
     # at least computed consistently (first goes in against bone only)
     together = measure.volume(composite.union(a, b))
-    best_single = max(measure.volume(two.reach["a"]), measure.volume(two.reach["b"]))
+    best_single = max(measure.volume(two.reach("a")), measure.volume(two.reach("b")))
     assert together >= best_single - _tol()
     assert measure.volume(a) > 0 and measure.volume(b) > 0
 

@@ -15,12 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from ..errors import ParameterError
 from ..kernel import composite
 from ..kernel.components import drop_small_components
-from ..kernel.levelset import LevelSet, resize
+from ..kernel.levelset import LevelSet
 from ..kernel.sweep import sweep
 from .frame import Frame, approach_direction
-
-#: translate step of the sweep, in voxels
-SWEEP_STEP = 0.25
 
 
 class ApproachParams(BaseModel):
@@ -49,27 +46,15 @@ class ApproachParams(BaseModel):
         return approach_direction(frame, self.angle_deg, self.elevation_deg)
 
 
-def corridor(bone: LevelSet, direction: np.ndarray, box: LevelSet) -> LevelSet:
-    """The part of ``bone`` that can shadow ``box``: inside the AABB of the box swept back
-    along −d through the whole bone grid (bone elsewhere cannot reach the box along d)."""
-    d = np.asarray(direction, dtype=np.float64)
-    blo, bhi = bone.offset, bone.offset + np.asarray(bone.shape)
-    lo, hi = box.offset, box.offset + np.asarray(box.shape)
-    reach = float(np.linalg.norm(bhi - blo)) / max(float(np.abs(d).max()), 1e-12)
-    back = -d / np.linalg.norm(d) * reach
-    clo = np.maximum(np.minimum(lo, np.floor(lo + back)).astype(np.int64), blo)
-    chi = np.minimum(np.maximum(hi, np.ceil(hi + back)).astype(np.int64), bhi)
-    if np.any(chi <= clo):
-        return LevelSet.empty(box.offset, (2, 2, 2), bone.voxel, bone.band)
-    return resize(bone, clo, tuple(int(x) for x in chi - clo))
-
-
 def shadow(bone: LevelSet, direction: np.ndarray, box: LevelSet) -> LevelSet:
-    """The bone swept along the insertion ``direction``, on ``box`` (mm, negative inside)."""
-    swept = sweep(corridor(bone, direction, box), direction, box=box, step_voxels=SWEEP_STEP)
-    # Conservative: the running minimum may miss half a step of depth between translates.
-    swept.values -= np.float32(0.5 * SWEEP_STEP * swept.voxel)
-    return resize(swept, box.offset, box.shape)
+    """The bone swept along the insertion ``direction``, on ``box`` (mm, negative inside).
+
+    The sweep reads the bone grid in place and marches only the lines that reach ``box``.
+    On smooth bone it is within a few hundredths of a voxel of the exact shadow, and within a
+    quarter voxel along swept sharp edges (:mod:`~..kernel.sweep`). No margin is added here:
+    the clearance step sets the scaffold back from every surface.
+    """
+    return sweep(bone, direction, box=box)
 
 
 def keep_large_components(ls: LevelSet, min_volume_mm3: float) -> tuple[LevelSet, int]:

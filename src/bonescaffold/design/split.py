@@ -20,14 +20,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ParameterError
-from ..kernel import composite, fields, measure
-from ..kernel.filter import rebuild
-from ..kernel.levelset import LevelSet
+from ..kernel import composite
+from ..kernel.levelset import LevelSet, resize
 from ..kernel.sweep import sweep
-from .approach import SWEEP_STEP, keep_large_components, shadow
+from .approach import keep_large_components, shadow
 from .frame import Frame, rotate
 
 
@@ -53,7 +53,72 @@ class TwoBodies:
     directions: dict[str, np.ndarray]
     order: list[str]  # insertion order, first to last
     plane: SplitPlane
-    reach: dict[str, LevelSet]
+    envelope: LevelSet  # cropped to its inside
+    shadows: dict[str, LevelSet]
+
+    def reach(self, body: str) -> LevelSet:
+        """What ``body``'s approach alone can fill: envelope − its shadow."""
+        return composite.difference(self.envelope, self.shadows[body])
+
+
+@njit(cache=True, parallel=True)
+def _reach_counts(env, sa, sb):  # pragma: no cover - jitted
+    """Inside sample counts of envelope − shadow_a and envelope − shadow_b (one pass)."""
+    nx, ny, nz = env.shape
+    ca = np.zeros(nx, dtype=np.int64)
+    cb = np.zeros(nx, dtype=np.int64)
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                e = env[i, j, k]
+                if e < 0.0:
+                    if -sa[i, j, k] < 0.0:
+                        ca[i] += 1
+                    if -sb[i, j, k] < 0.0:
+                        cb[i] += 1
+    return ca.sum(), cb.sum()
+
+
+@njit(cache=True, parallel=True)
+def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
+    """F0 = max(env, −sh_F, min(side_F, sh_L)), clamped: the first body's side of the plane
+    (``side_F = (x − p0)·n``, index coordinates of ``env``) and what L cannot reach, both
+    within F's reach. Written as one composition of the original fields, so no sheet of
+    near-zero values appears where two derived fields share a surface."""
+    nx, ny, nz = env.shape
+    out = np.empty((nx, ny, nz), dtype=np.float32)
+    for i in prange(nx):
+        for j in range(ny):
+            base = (i - p0[0]) * n[0] + (j - p0[1]) * n[1]
+            for k in range(nz):
+                side = (base + (k - p0[2]) * n[2]) * h
+                v = sl[i, j, k]
+                v = side if side < v else v
+                w = -sf[i, j, k]
+                v = w if w > v else v
+                w = env[i, j, k]
+                v = w if w > v else v
+                out[i, j, k] = min(max(v, -band), band)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _late_body(env, sl, f0, blocked, margin, band):  # pragma: no cover - jitted
+    """L = max(env, −sh_L, −F0, −(blocked − margin)), clamped."""
+    nx, ny, nz = env.shape
+    out = np.empty((nx, ny, nz), dtype=np.float32)
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                v = env[i, j, k]
+                w = -sl[i, j, k]
+                v = w if w > v else v
+                w = -f0[i, j, k]
+                v = w if w > v else v
+                w = margin - blocked[i, j, k]
+                v = w if w > v else v
+                out[i, j, k] = min(max(v, -band), band)
+    return out
 
 
 def split_plane(
@@ -91,29 +156,44 @@ def split_bodies(
     shadows: dict[str, LevelSet] | None = None,
     min_fragment_mm3: float = np.pi / 6.0,
 ) -> TwoBodies:
-    """Split the envelope into bodies ``a`` (approach ``d_a``) and ``b`` (``d_b``); see module."""
+    """Split the envelope into bodies ``a`` (approach ``d_a``) and ``b`` (``d_b``); see module.
+
+    ``shadows`` (the bone swept along each direction) must cover the envelope's inside box;
+    they are computed when not given.
+    """
     dirs = {"a": np.asarray(d_a, float), "b": np.asarray(d_b, float)}
     sh = shadows or {k: shadow(bone, d, envelope) for k, d in dirs.items()}
     envelope = composite.crop_to_inside(envelope)  # every grid below lives on this box
-    reach = {k: composite.difference(envelope, sh[k]) for k in dirs}
-    vol = {k: measure.voxel_volume(reach[k]) for k in dirs}
-    first = "a" if vol["a"] >= vol["b"] else "b"
+    h, band = envelope.voxel, envelope.band
+    sub = {k: _on_box(v, envelope) for k, v in sh.items()}
+    ca, cb = _reach_counts(envelope.values, sub["a"], sub["b"])
+    first = "a" if ca >= cb else "b"
     later = "b" if first == "a" else "a"
     towards = plane.normal if first == "b" else -plane.normal  # the half-space's outside
-    side_first = fields.halfspace(plane.point, towards, like=envelope)
-    f0 = composite.union(
-        composite.intersection(reach[first], side_first),
-        composite.difference(reach[first], reach[later]),
+    p0 = np.asarray(plane.point, dtype=np.float64) / h - envelope.offset
+    f0 = LevelSet(
+        _first_body(envelope.values, sub[first], sub[later], p0, towards, h, np.float32(band)),
+        envelope.offset.copy(), h, band,
+    )  # fmt: skip
+    blocked = sweep(f0, dirs[later], box=envelope)
+    # half a voxel between the seated F and L's path, so the meshes do not touch
+    late = _late_body(
+        envelope.values, sub[later], f0.values, blocked.values, np.float32(0.5 * h),
+        np.float32(band),
+    )  # fmt: skip
+    late, _ = keep_large_components(
+        LevelSet(late, envelope.offset.copy(), h, band), min_fragment_mm3
     )
-    # F0 is a max/min of fields: off its surface its small positive values are only lower
-    # bounds, which the sweep would smear and the margin below turn inside. Sweep a true
-    # distance instead.
-    blocked = sweep(rebuild(f0), dirs[later], box=envelope, step_voxels=SWEEP_STEP)
-    # conservative by half a translate step, plus half a voxel between the bodies' paths
-    blocked.values -= np.float32((0.5 * SWEEP_STEP + 0.5) * blocked.voxel)
-    late = composite.difference(composite.difference(reach[later], f0), blocked)
-    late, _ = keep_large_components(late, min_fragment_mm3)
-    early = composite.difference(reach[first], late)
+    early = composite.difference(composite.difference(envelope, sh[first]), late)
     early, _ = keep_large_components(early, min_fragment_mm3)
     bodies = {first: early, later: late}
-    return TwoBodies(bodies, dirs, [first, later], plane, reach)
+    return TwoBodies(bodies, dirs, [first, later], plane, envelope, sh)
+
+
+def _on_box(ls: LevelSet, box: LevelSet) -> np.ndarray:
+    """``ls``'s values on ``box``'s index box: a view when it contains the box."""
+    lo = box.offset - ls.offset
+    hi = lo + np.asarray(box.shape)
+    if np.all(lo >= 0) and np.all(hi <= np.asarray(ls.shape)):
+        return ls.values[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    return resize(ls, box.offset, box.shape).values

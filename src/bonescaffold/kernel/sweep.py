@@ -1,9 +1,27 @@
 """Sweep a solid to infinity along a direction: the shadow S = {b + t·d : b in B, t >= 0}.
 
-As a field, S(x) = min over t >= 0 of f(x − t·d): a running minimum along d. Doubling keeps it
-cheap: S_1 = f, S_2k(x) = min(S_k(x), S_k(x − k·h·d)), so a box n samples across needs about
-log2(n) passes of trilinear shifts instead of n. The result is a (bounded-from-above) distance:
-exact outside the shadow wherever f is, which is all the surgical-approach module needs.
+As a field, S(x) = min over t >= 0 of f(x − t·d): a running minimum along the lines parallel
+to d. Outside the shadow this is the exact distance to it wherever f is exact (the distance to
+a union of translates is the least of their distances), which is all the surgical-approach
+module needs.
+
+The lines are marched slice by slice along the lattice axis closest to d (a shear-warp
+traversal). Each line keeps its own running minimum, so f is interpolated once per line and
+slice, and the result once per output voxel. There is no interpolation of interpolated values,
+so nothing diffuses along the sweep, however long it is. The doubling scheme this replaced
+needed ~11 trilinear passes over the whole box.
+
+Between two slices a line travels ``s = h·|d|/|d_k|`` (h to √3·h), and f can dip below both
+end samples in that gap where the line passes a bone feature. There f is convex along the line,
+and the two neighbouring chords, extended, lie below it: their crossing bounds the dip from
+below (never lower than the 1-Lipschitz bound). Where the line runs along a surface, f is flat
+and the samples' minimum is exact.
+
+Accuracy near the surface (``tests/kernel/test_sweep.py``): a swept ball is within 0.15 voxel
+of the exact capsule distance, and almost everywhere within 0.03. A cube, whose edges and
+corners are the worst case, is within −0.5/+0.25 voxel of a brute-force running minimum of
+its own field. The read-out interpolates between lines, and across a swept sharp edge that
+comes out a hair high. The solid itself (t = 0) is always in its sweep exactly.
 """
 
 from __future__ import annotations
@@ -12,79 +30,203 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import ParameterError
-from .levelset import LevelSet, resize
+from .levelset import LevelSet
+
+
+@njit(cache=True, inline="always")
+def _segment_min(f2, f1, f0, c, s, far):  # pragma: no cover - jitted
+    """Least value of f on the segment between samples f1 and f0 (``s`` mm apart).
+
+    ``f2`` and ``c`` are the samples one step before and after. Where f dips between samples
+    (the two outer chords fall toward the segment), f is convex there (a line passing a bone
+    feature), and extended chords of a convex function lie below it: the segment's minimum is
+    at least their crossing. 1-Lipschitz bounds it from below by (f1 + f0 − s)/2 as well.
+    Elsewhere the minimum of the end samples stands (a line along a surface: f flat).
+    """
+    m = f1 if f1 < f0 else f0
+    if m >= far:
+        return far
+    g1 = f1 - f2
+    g2 = c - f0
+    if g1 < 0.0 and g2 > 0.0:
+        t = (f0 - g2 - f1) / (g1 - g2)
+        if 0.0 < t < 1.0:
+            v = f1 + g1 * t
+            floor = 0.5 * (f1 + f0 - s)
+            v = v if v > floor else floor
+            m = v if v < m else m
+    return m
+
+
+@njit(cache=True, inline="always")
+def _slice_sample(src, kb, x, y, rect, far):  # pragma: no cover - jitted
+    """Bilinear sample of ``src[:, :, kb]`` at fractional (x, y); ``far`` off the grid and
+    outside the slice's rectangle of near values ``rect[kb]``."""
+    n0, n1, n2 = src.shape
+    if kb < 0 or kb >= n2:
+        return far
+    if x <= rect[kb, 0] - 1 or x >= rect[kb, 1] + 1 or y <= rect[kb, 2] - 1 or y >= rect[kb, 3] + 1:
+        return far
+    x0 = int(np.floor(x))
+    y0 = int(np.floor(y))
+    fx = x - x0
+    fy = y - y0
+    acc = 0.0
+    for di in range(2):
+        ii = x0 + di
+        wi = fx if di else 1.0 - fx
+        for dj in range(2):
+            jj = y0 + dj
+            wj = fy if dj else 1.0 - fy
+            if 0 <= ii < n0 and 0 <= jj < n1:
+                v = src[ii, jj, kb]
+            else:
+                v = far
+            acc += wi * wj * v
+    return acc
 
 
 @njit(cache=True, parallel=True)
-def _shifted_min(src, dst, sx, sy, sz, background):  # pragma: no cover - jitted
-    """dst = min(src, src sampled at (i - sx, j - sy, k - sz)) by trilinear interpolation."""
-    nx, ny, nz = src.shape
-    for i in prange(nx):
-        x = i - sx
-        x0 = int(np.floor(x))
-        fx = x - x0
-        for j in range(ny):
-            y = j - sy
-            y0 = int(np.floor(y))
-            fy = y - y0
-            for k in range(nz):
-                z = k - sz
-                z0 = int(np.floor(z))
-                fz = z - z0
-                acc = 0.0
-                for di in range(2):
-                    wi = fx if di else 1.0 - fx
-                    ii = x0 + di
-                    for dj in range(2):
-                        wj = fy if dj else 1.0 - fy
-                        jj = y0 + dj
-                        for dk in range(2):
-                            wk = fz if dk else 1.0 - fz
-                            kk = z0 + dk
-                            if 0 <= ii < nx and 0 <= jj < ny and 0 <= kk < nz:
-                                v = src[ii, jj, kk]
+def _near_rects(src, far):  # pragma: no cover - jitted
+    """Per slice k of ``src`` (axis 2): [i_lo, i_hi, j_lo, j_hi] of the values below ``far``
+    (an empty slice gets lo > hi)."""
+    n0, n1, n2 = src.shape
+    rect = np.empty((n2, 4), dtype=np.float64)
+    for k in prange(n2):
+        ilo, ihi, jlo, jhi = n0, -1, n1, -1
+        for i in range(n0):
+            for j in range(n1):
+                if src[i, j, k] < far:
+                    ilo = min(ilo, i)
+                    ihi = max(ihi, i)
+                    jlo = min(jlo, j)
+                    jhi = max(jhi, j)
+        rect[k, 0] = ilo
+        rect[k, 1] = ihi
+        rect[k, 2] = jlo
+        rect[k, 3] = jhi
+    return rect
+
+
+@njit(cache=True, parallel=True)
+def _march(
+    src, rect, out, o0, o1, o2, a, b, step, u0, v0, nu, nv, k_first, k_last, s, far
+):  # pragma: no cover - jitted
+    """Running minimum of ``src`` along lines (u + a·k, v + b·k, k), read out into ``out``.
+
+    Axis 2 of both (transposed) views is the march axis; output index (i, j, k) is source
+    index (i + o0, j + o1, k + o2). Lines are the integer (u, v) at source slice 0, offset by
+    (u0, v0). Slices run from ``k_first`` to ``k_last`` inclusive by ``step`` (±1, the sign of
+    d along the axis).
+    """
+    m0, m1, m2 = out.shape
+    n0, n1, n2 = src.shape
+    state = np.full((nu, nv), far, dtype=np.float64)
+    f2 = np.full((nu, nv), far, dtype=np.float64)  # samples at k - 2 step, k - step, k
+    f1 = np.full((nu, nv), far, dtype=np.float64)
+    f0 = np.empty((nu, nv), dtype=np.float64)
+    for iu in prange(nu):
+        for iv in range(nv):
+            f0[iu, iv] = _slice_sample(
+                src, k_first, iu + u0 + a * k_first, iv + v0 + b * k_first, rect, far
+            )
+    kb = k_first
+    while True:
+        kn = kb + step  # look one slice ahead to bound the dip before this one
+        for iu in prange(nu):
+            u = iu + u0
+            for iv in range(nv):
+                if state[iu, iv] <= -far:
+                    continue  # deep inside: nothing can lower it
+                c = _slice_sample(src, kn, u + a * kn, iv + v0 + b * kn, rect, far)
+                e = _segment_min(f2[iu, iv], f1[iu, iv], f0[iu, iv], c, s, far)
+                if e < state[iu, iv]:
+                    state[iu, iv] = e
+                f2[iu, iv] = f1[iu, iv]
+                f1[iu, iv] = f0[iu, iv]
+                f0[iu, iv] = c
+        k = kb - o2
+        if 0 <= k < m2:
+            # the output slice's voxels sit at one fractional offset from the lines
+            xs = o0 - a * kb - u0
+            ys = o1 - b * kb - v0
+            fx0 = int(np.floor(xs))
+            fy0 = int(np.floor(ys))
+            fx = xs - fx0
+            fy = ys - fy0
+            for i in prange(m0):
+                for j in range(m1):
+                    acc = 0.0
+                    for di in range(2):
+                        wi = fx if di else 1.0 - fx
+                        ii = i + fx0 + di
+                        for dj in range(2):
+                            wj = fy if dj else 1.0 - fy
+                            jj = j + fy0 + dj
+                            if 0 <= ii < nu and 0 <= jj < nv:
+                                acc += wi * wj * state[ii, jj]
                             else:
-                                v = background
-                            acc += wi * wj * wk * v
-                cur = src[i, j, k]
-                dst[i, j, k] = acc if acc < cur else cur
+                                acc += wi * wj * far
+                    # the t = 0 term exactly: the solid itself is always in its sweep
+                    si, sj = i + o0, j + o1
+                    if 0 <= si < n0 and 0 <= sj < n1 and 0 <= kb < n2:
+                        v = src[si, sj, kb]
+                        acc = v if v < acc else acc
+                    out[i, j, k] = acc
+        if kb == k_last:
+            break
+        kb = kn
 
 
-def sweep(
-    ls: LevelSet, direction, box: LevelSet | None = None, *, step_voxels: float = 0.25
-) -> LevelSet:
-    """The solid ``ls`` swept along ``direction`` (unit vector, world frame) to the box's end.
+def sweep(ls: LevelSet, direction, box: LevelSet | None = None) -> LevelSet:
+    """The solid ``ls`` swept along ``direction`` (unit vector, world frame), on ``box``.
 
     Parameters
     ----------
-    ls : the solid (mm, negative inside).
+    ls : the solid (mm, negative inside); outside its grid it is background (``+band``).
     direction : the sweep direction d; the shadow is ``{b + t d, t >= 0}``.
-    box : compute on this level set's index box, grown to contain ``ls`` (default: ``ls``'s
-        own box). Everything of the shadow that falls outside the box is cut off.
-    step_voxels : the translates are ``t = n·step`` apart; between two of them the running
-        minimum can miss at most ``step/2`` of depth (f is 1-Lipschitz), so a caller that must
-        be conservative subtracts ``0.5·step_voxels·voxel`` from the result.
+    box : the level set whose index box the result lives on (default ``ls``'s own). Only
+        ``ls`` casts the shadow, so translates from beyond its grid are not seen.
+
+    Returns
+    -------
+    LevelSet on ``box``'s index box with ``ls``'s band (accuracy: module docstring).
     """
-    if not 0 < step_voxels <= 1:
-        raise ParameterError(f"step_voxels must be in (0, 1], got {step_voxels}")
     d = np.asarray(direction, dtype=np.float64).reshape(-1)
     n = np.linalg.norm(d)
     if d.shape != (3,) or not np.isfinite(n) or n == 0:
         raise ParameterError(f"sweep direction must be a non-zero 3-vector, got {direction!r}")
     d = d / n
-    if box is None:
-        lo, hi = ls.offset, ls.offset + ls.shape
+    box = ls if box is None else box
+    if not np.isclose(box.voxel, ls.voxel):
+        raise ParameterError(f"sweep box voxel {box.voxel} differs from the solid's {ls.voxel}")
+    axis = int(np.argmax(np.abs(d)))
+    perm = [x for x in range(3) if x != axis] + [axis]  # march along the last view axis
+    src = ls.values.transpose(perm)
+    out_values = np.empty(box.shape, dtype=ls.values.dtype)
+    out = out_values.transpose(perm)
+    off = (np.asarray(box.offset) - np.asarray(ls.offset))[perm]
+    dk = d[axis]
+    a, b = d[perm[0]] / dk, d[perm[1]] / dk  # lateral index shift per slice
+    step = 1 if dk > 0 else -1
+    m0, m1, m2 = out.shape
+    n2 = src.shape[2]
+    # slices: from the upstream end of (source ∪ output) to the output's downstream end
+    k_lo, k_hi = min(0, off[2]), max(n2 - 1, off[2] + m2 - 1)
+    if step > 0:
+        k_first, k_last = k_lo, off[2] + m2 - 1
     else:
-        lo = np.minimum(ls.offset, box.offset)
-        hi = np.maximum(ls.offset + ls.shape, box.offset + box.shape)
-    cur = resize(ls, lo, tuple(int(x) for x in hi - lo)).values
-    nxt = np.empty_like(cur)
-    # Longest path through the box along d, in samples.
-    reach = float(np.abs(d) @ (np.asarray(cur.shape, dtype=np.float64)))
-    k = float(step_voxels)
-    bg = np.float32(ls.band)
-    while k < reach:
-        _shifted_min(cur, nxt, k * d[0], k * d[1], k * d[2], bg)
-        cur, nxt = nxt, cur
-        k *= 2.0
-    return LevelSet(cur, lo, ls.voxel, ls.band)
+        k_first, k_last = k_hi, off[2]
+    # lines: every one that passes an output voxel, at its source-slice-0 coordinate
+    ks = np.array([off[2], off[2] + m2 - 1], dtype=np.float64)
+    us = np.concatenate([off[0] - a * ks, off[0] + m0 - 1 - a * ks])
+    vs = np.concatenate([off[1] - b * ks, off[1] + m1 - 1 - b * ks])
+    u0, v0 = int(np.floor(us.min())) - 1, int(np.floor(vs.min())) - 1
+    nu, nv = int(np.ceil(us.max())) + 2 - u0, int(np.ceil(vs.max())) + 2 - v0
+    s = ls.voxel * float(np.linalg.norm([a, b, 1.0]))
+    far = float(ls.band)
+    _march(
+        src, _near_rects(src, far), out, int(off[0]), int(off[1]), int(off[2]), a, b, step,
+        u0, v0, nu, nv, int(k_first), int(k_last), s, far,
+    )  # fmt: skip
+    return LevelSet(out_values, np.asarray(box.offset).copy(), ls.voxel, ls.band)
