@@ -1,24 +1,58 @@
 """Process-level settings that make large level sets cheap to allocate.
 
-NumPy asks the kernel for transparent huge pages on every large array (``madvise``). Where the
-kernel compacts memory synchronously to satisfy that (``defrag = madvise``, the default on many
-distributions and on our CI machines), each fresh 100 MB grid costs ~0.2 s of page faults
-instead of ~0.04 s (benchmarks/bench_alloc.py), and a workflow allocates hundreds of them.
-The app and the benchmarks therefore turn the hint off; set ``BONESCAFFOLD_HUGEPAGES=1`` to
-keep NumPy's default.
+A workflow allocates hundreds of 10–100 MB grids, and on a virtual machine the first touch of
+each page can cost more than the computation (``benchmarks/bench_alloc.py``):
+
+* **Huge-page hint.** NumPy asks the kernel for transparent huge pages on every large array
+  (``madvise``). Where the kernel compacts memory synchronously for that (``defrag =
+  madvise``, the default on many distributions and on our CI machines), a fresh 100 MB grid
+  costs ~0.2 s of page faults instead of ~0.04 s. We turn the hint off.
+  ``BONESCAFFOLD_HUGEPAGES=1`` keeps NumPy's default.
+* **Freed grids are kept for reuse.** glibc serves every block over 32 MB with its own
+  ``mmap`` and returns it to the kernel on ``free``. The next grid of that size is then
+  faulted in again, page by page, each time. We let the heap serve large blocks too
+  (``M_MMAP_MAX = 0``) and keep up to 1 GiB of freed memory (``M_TRIM_THRESHOLD``), so an
+  edit reuses the pages the previous one touched. The cost: the process holds on to its
+  high-water mark. ``BONESCAFFOLD_MALLOC=system`` keeps glibc's defaults.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 
 import numpy as np
 
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+#: freed memory the heap keeps for reuse instead of returning it to the kernel
+KEEP_FREED_BYTES = 2**30
+
 
 def tune_allocation() -> bool:
-    """Turn NumPy's huge-page hint off for this process (unless asked not to); returns the
-    setting that was in effect before."""
+    """Apply the settings above to this process (idempotent); returns whether NumPy's
+    huge-page hint was on before."""
+    _keep_freed_blocks()
     setter = getattr(np._core.multiarray, "_set_madvise_hugepage", None)
     if setter is None or os.environ.get("BONESCAFFOLD_HUGEPAGES") == "1":
         return True
     return bool(setter(False))
+
+
+def _keep_freed_blocks() -> bool:
+    """glibc only: large blocks from the heap, freed memory kept. True when applied."""
+    if os.environ.get("BONESCAFFOLD_MALLOC") == "system":
+        return False
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        mallopt = getattr(libc, "mallopt", None)
+        gnu = getattr(libc, "gnu_get_libc_version", None)
+    except OSError:
+        return False
+    if mallopt is None or gnu is None:  # not glibc (musl, macOS): leave the allocator alone
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    ok = mallopt(_M_MMAP_MAX, 0) == 1
+    return bool(ok and mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES) == 1)

@@ -53,3 +53,28 @@ def test_the_current_recipe_is_kept_even_over_budget():
     assert len(g.memory) == 2  # both over budget, both in use
     g.get("doubled")
     assert calls == ["grid", "doubled"]
+
+
+def test_coming_back_to_a_recipe_makes_its_incremental_results_the_ones_patched():
+    """Serving a cached result marks the incremental stages under it as last seen: the next
+    edit patches what the user is looking at, not what was computed most recently."""
+    seen: list = []
+
+    def patched(p, g, prev=None):
+        seen.append(None if prev is None else prev["v"])
+        return {"v": p["v"], "g": g}
+
+    stages = {
+        "grid": Stage("grid", (), lambda r: {"n": 4, "v": r["g"]}, lambda p: np.full(4, p["v"])),
+        "inc": Stage("inc", ("grid",), lambda r: {"v": r["v"]}, patched, incremental=True),
+        "out": Stage("out", ("inc",), lambda r: {}, lambda p, x: x["v"]),
+    }
+    g = Graph(stages, {"g": 0.0, "v": 1})
+    assert g.get("out") == 1
+    g2 = g.with_recipe({"g": 0.0, "v": 2})
+    assert g2.get("out") == 2
+    g.get("out")  # back to the first recipe: cached, nothing runs
+    assert seen == [None, 1]
+    g3 = g.with_recipe({"g": 0.0, "v": 3})
+    assert g3.get("out") == 3
+    assert seen == [None, 1, 1]  # patched from v=1, the recipe on screen, not v=2

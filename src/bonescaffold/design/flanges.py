@@ -146,14 +146,28 @@ def _normals(ls: LevelSet | Support, pts: np.ndarray) -> np.ndarray:
 
 
 def _coarse_grid(support: Support, lo_mm: np.ndarray, hi_mm: np.ndarray) -> LevelSet:
-    """``support`` resampled (trilinear) on a lattice of about COARSE_MM over [lo, hi]."""
+    """``support`` on a lattice of about COARSE_MM over [lo, hi]: every k-th lattice sample of
+    its parts (the coarse lattice is a sub-lattice, so no interpolation is needed)."""
     k = max(1, int(round(COARSE_MM / support.voxel)))
     hc = k * support.voxel
     lo = np.floor(lo_mm / hc).astype(np.int64)
     hi = np.ceil(hi_mm / hc).astype(np.int64)
-    axes = [np.arange(lo[a], hi[a] + 1) * hc for a in range(3)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    vals = support.sample(pts).reshape(tuple(len(x) for x in axes))
+    shape = tuple(int(x) for x in hi - lo + 1)
+    band = np.float32(support.band)
+    vals = np.full(shape, band, dtype=np.float32)
+    for part in support.parts:
+        # coarse indices c with fine index k·c inside the part's grid
+        c0 = np.maximum(lo, -(-part.offset // k))
+        c1 = np.minimum(hi + 1, (part.offset + np.asarray(part.shape) - 1) // k + 1)
+        if np.any(c1 <= c0):
+            continue
+        src = tuple(
+            slice(int(k * a - o), int(k * (b - 1) - o) + 1, k)
+            for a, b, o in zip(c0, c1, part.offset, strict=True)
+        )
+        dst = tuple(slice(int(a - l), int(b - l)) for a, b, l in zip(c0, c1, lo, strict=True))
+        np.minimum(vals[dst], part.values[src], out=vals[dst])
+    np.minimum(vals, band, out=vals)
     return LevelSet(vals, lo, hc, support.band)
 
 
@@ -202,7 +216,7 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     the distance to the nearest of ``sites`` (the support's zero crossings of the lattice edges
     up to t + band around the box, which lie within about a voxel of each other, so at height
     t the error is below h²/(2t)). Only samples inside the footprint ``tube`` (+ band) are
-    measured; elsewhere the layer is +band. Samples farther than ~2 voxels from the upper face
+    measured; elsewhere the layer is +band. Samples farther than a voxel from the upper face
     get a bound of the right sign instead of the exact height (see the coarse pass).
     """
     band = np.float32(sup.band)
@@ -224,8 +238,9 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
 
     # Coarse pass on every other sample: d is 1-Lipschitz and each sample lies within h·√3 of
     # its coarse neighbour, so samples clearly inside the layer or clearly above it are
-    # settled from there (the plate is a sign-exact field; only samples near its upper face
-    # need the exact height, which the fine pass gives them).
+    # settled from there. The plate is a sign-exact field; only the samples within a voxel of
+    # its upper face place that face (the zero crossings of their lattice edges), and those
+    # get the exact height from the fine pass.
     coarse = (cand + 1) // 2  # index of the nearest even sample, halved
     dims = coarse.max(axis=0) + 1
     flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]
@@ -233,7 +248,7 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     ck = np.stack(np.unravel_index(keys, tuple(int(x) for x in dims)), axis=1)
     dc = height(2 * ck, reach + 2.0 * h)[inverse]
     slack = h * np.sqrt(3.0)
-    near = np.abs(dc - t) <= slack + 2.0 * h
+    near = np.abs(dc - t) <= slack + h
     d = np.where(dc - t < 0.0, dc + slack, np.inf)  # settled inside: an upper bound of d
     d[near] = height(cand[near], reach)
     idx = tuple(cand.T)

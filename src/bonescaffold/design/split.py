@@ -25,9 +25,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ParameterError
 from ..kernel import composite
+from ..kernel.components import drop_small_components
 from ..kernel.levelset import LevelSet, resize
 from ..kernel.sweep import sweep
-from .approach import keep_large_components, shadow
+from .approach import on_box, reach_box, shadow
 from .frame import Frame, rotate
 
 
@@ -62,24 +63,6 @@ class TwoBodies:
 
 
 @njit(cache=True, parallel=True)
-def _reach_counts(env, sa, sb):  # pragma: no cover - jitted
-    """Inside sample counts of envelope − shadow_a and envelope − shadow_b (one pass)."""
-    nx, ny, nz = env.shape
-    ca = np.zeros(nx, dtype=np.int64)
-    cb = np.zeros(nx, dtype=np.int64)
-    for i in prange(nx):
-        for j in range(ny):
-            for k in range(nz):
-                e = env[i, j, k]
-                if e < 0.0:
-                    if -sa[i, j, k] < 0.0:
-                        ca[i] += 1
-                    if -sb[i, j, k] < 0.0:
-                        cb[i] += 1
-    return ca.sum(), cb.sum()
-
-
-@njit(cache=True, parallel=True)
 def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
     """F0 = max(env, −sh_F, min(side_F, sh_L)), clamped: the first body's side of the plane
     (``side_F = (x − p0)·n``, index coordinates of ``env``) and what L cannot reach, both
@@ -97,6 +80,23 @@ def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
                 w = -sf[i, j, k]
                 v = w if w > v else v
                 w = env[i, j, k]
+                v = w if w > v else v
+                out[i, j, k] = min(max(v, -band), band)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _early_body(env, sf, late, band):  # pragma: no cover - jitted
+    """F = max(env, −sh_F, −L), clamped: all F can reach that L did not take."""
+    nx, ny, nz = env.shape
+    out = np.empty((nx, ny, nz), dtype=np.float32)
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                v = env[i, j, k]
+                w = -sf[i, j, k]
+                v = w if w > v else v
+                w = -late[i, j, k]
                 v = w if w > v else v
                 out[i, j, k] = min(max(v, -band), band)
     return out
@@ -163,10 +163,12 @@ def split_bodies(
     """
     dirs = {"a": np.asarray(d_a, float), "b": np.asarray(d_b, float)}
     sh = shadows or {k: shadow(bone, d, envelope) for k, d in dirs.items()}
-    envelope = composite.crop_to_inside(envelope)  # every grid below lives on this box
+    box, (ca, cb) = reach_box(envelope, [sh["a"], sh["b"]], min_fragment_mm3)
+    if box is None:
+        raise ParameterError("neither approach reaches any of the cavity: no scaffold to split")
+    envelope = resize(envelope, *box)  # every grid below lives on the reaches' box
     h, band = envelope.voxel, envelope.band
-    sub = {k: _on_box(v, envelope) for k, v in sh.items()}
-    ca, cb = _reach_counts(envelope.values, sub["a"], sub["b"])
+    sub = {k: on_box(v, *box) for k, v in sh.items()}
     first = "a" if ca >= cb else "b"
     later = "b" if first == "a" else "a"
     towards = plane.normal if first == "b" else -plane.normal  # the half-space's outside
@@ -181,19 +183,10 @@ def split_bodies(
         envelope.values, sub[later], f0.values, blocked.values, np.float32(0.5 * h),
         np.float32(band),
     )  # fmt: skip
-    late, _ = keep_large_components(
-        LevelSet(late, envelope.offset.copy(), h, band), min_fragment_mm3
-    )
-    early = composite.difference(composite.difference(envelope, sh[first]), late)
-    early, _ = keep_large_components(early, min_fragment_mm3)
+    late = LevelSet(late, envelope.offset.copy(), h, band)
+    late, _ = drop_small_components(late, min_fragment_mm3, inplace=True)
+    early = _early_body(envelope.values, sub[first], late.values, np.float32(band))
+    early = LevelSet(early, envelope.offset.copy(), h, band)
+    early, _ = drop_small_components(early, min_fragment_mm3, inplace=True)
     bodies = {first: early, later: late}
     return TwoBodies(bodies, dirs, [first, later], plane, envelope, sh)
-
-
-def _on_box(ls: LevelSet, box: LevelSet) -> np.ndarray:
-    """``ls``'s values on ``box``'s index box: a view when it contains the box."""
-    lo = box.offset - ls.offset
-    hi = lo + np.asarray(box.shape)
-    if np.all(lo >= 0) and np.all(hi <= np.asarray(ls.shape)):
-        return ls.values[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    return resize(ls, box.offset, box.shape).values

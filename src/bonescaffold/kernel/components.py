@@ -108,12 +108,17 @@ def min_samples(min_volume_mm3: float, voxel: float) -> int:
 
 
 def drop_small_components(
-    ls: LevelSet, min_volume_mm3: float, region: tuple[np.ndarray, np.ndarray] | None = None
+    ls: LevelSet,
+    min_volume_mm3: float,
+    region: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    inplace: bool = False,
 ) -> tuple[LevelSet, int]:
-    """``ls`` with the inside components smaller than ``min_volume_mm3`` set to background."""
+    """``ls`` with the inside components smaller than ``min_volume_mm3`` set to background
+    (in ``ls`` itself with ``inplace``, for a grid the caller just made)."""
     small, n = small_component_mask(ls.values < 0, min_samples(min_volume_mm3, ls.voxel), region)
     if n == 0:
         return ls, 0
-    out = ls.copy()
+    out = ls if inplace else ls.copy()
     out.values[small] = np.float32(ls.band)
     return out, n

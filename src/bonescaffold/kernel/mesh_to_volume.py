@@ -234,7 +234,8 @@ def _slabs(
     """
     n_slabs = max(1, min(nx, _SLABS_PER_THREAD * numba.get_num_threads()))
     span = (tri_hi_i - tri_lo_i + 1).astype(np.float64)
-    work = np.prod(np.maximum(tri_hi - tri_lo + 1, 1.0), axis=1)
+    ext = np.maximum(tri_hi - tri_lo + 1, 1.0)
+    work = ext[:, 0] * ext[:, 1] * ext[:, 2]
     dens = work / span
     per_i = np.cumsum(
         np.bincount(tri_lo_i, weights=dens, minlength=nx + 1)
@@ -661,8 +662,11 @@ def _raster(
     b = band / voxel
     lo = np.asarray(lo, dtype=np.int64).reshape(3)
     shp = np.asarray(shape, dtype=np.int64)
-    t = V[F]
-    t_min, t_max = t.min(axis=1), t.max(axis=1)
+    va, vb, vc = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    # (elementwise over the three corners: a reduction over a length-3 middle axis is ~10x
+    # slower in NumPy)
+    t_min = np.minimum(np.minimum(va, vb), vc)
+    t_max = np.maximum(np.maximum(va, vb), vc)
     tri_lo = np.maximum(np.ceil(t_min - b) - lo, 0.0)  # box indices
     tri_hi = np.minimum(np.floor(t_max + b) - lo, shp - 1.0)
     # a crossing along x may land one sample past the box: bin one index wider

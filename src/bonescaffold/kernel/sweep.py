@@ -178,14 +178,17 @@ def _march(
         kb = kn
 
 
-def sweep(ls: LevelSet, direction, box: LevelSet | None = None) -> LevelSet:
+def sweep(
+    ls: LevelSet, direction, box: LevelSet | tuple[np.ndarray, tuple[int, int, int]] | None = None
+) -> LevelSet:
     """The solid ``ls`` swept along ``direction`` (unit vector, world frame), on ``box``.
 
     Parameters
     ----------
     ls : the solid (mm, negative inside); outside its grid it is background (``+band``).
     direction : the sweep direction d; the shadow is ``{b + t d, t >= 0}``.
-    box : the level set whose index box the result lives on (default ``ls``'s own). Only
+    box : the index box of the result: a level set's, or (offset, shape) on ``ls``'s lattice
+        (default ``ls``'s own box). Only
         ``ls`` casts the shadow, so translates from beyond its grid are not seen.
 
     Returns
@@ -197,15 +200,20 @@ def sweep(ls: LevelSet, direction, box: LevelSet | None = None) -> LevelSet:
     if d.shape != (3,) or not np.isfinite(n) or n == 0:
         raise ParameterError(f"sweep direction must be a non-zero 3-vector, got {direction!r}")
     d = d / n
-    box = ls if box is None else box
-    if not np.isclose(box.voxel, ls.voxel):
-        raise ParameterError(f"sweep box voxel {box.voxel} differs from the solid's {ls.voxel}")
+    if box is None:
+        box = ls
+    if isinstance(box, LevelSet):
+        if not np.isclose(box.voxel, ls.voxel):
+            raise ParameterError(f"sweep box voxel {box.voxel} differs from the solid's {ls.voxel}")
+        box = (box.offset, box.shape)
+    box_offset = np.asarray(box[0], dtype=np.int64).reshape(3)
+    box_shape = tuple(int(n) for n in box[1])
     axis = int(np.argmax(np.abs(d)))
     perm = [x for x in range(3) if x != axis] + [axis]  # march along the last view axis
     src = ls.values.transpose(perm)
-    out_values = np.empty(box.shape, dtype=ls.values.dtype)
+    out_values = np.empty(box_shape, dtype=ls.values.dtype)
     out = out_values.transpose(perm)
-    off = (np.asarray(box.offset) - np.asarray(ls.offset))[perm]
+    off = (box_offset - np.asarray(ls.offset))[perm]
     dk = d[axis]
     a, b = d[perm[0]] / dk, d[perm[1]] / dk  # lateral index shift per slice
     step = 1 if dk > 0 else -1
@@ -229,4 +237,4 @@ def sweep(ls: LevelSet, direction, box: LevelSet | None = None) -> LevelSet:
         src, _near_rects(src, far), out, int(off[0]), int(off[1]), int(off[2]), a, b, step,
         u0, v0, nu, nv, int(k_first), int(k_last), s, far,
     )  # fmt: skip
-    return LevelSet(out_values, np.asarray(box.offset).copy(), ls.voxel, ls.band)
+    return LevelSet(out_values, box_offset.copy(), ls.voxel, ls.band)

@@ -176,8 +176,22 @@ class Graph:
         return result
 
     def _served(self, st: Stage, result: Any) -> Any:
-        if st.incremental:  # the next edit patches what the user last saw
+        """A cached result: it and the incremental stages it was built from become what the
+        next edit patches (what the user last saw), as if they had just run."""
+        if st.incremental:
             self.last[st.name] = result
+        todo, seen = list(st.deps), set()
+        while todo:
+            name = todo.pop()
+            if name in seen:
+                continue
+            seen.add(name)
+            dep = self.stages[name]
+            if dep.incremental:
+                cached = self.memory.get(self.key(name))
+                if cached is not None:
+                    self.last[name] = cached
+            todo.extend(dep.deps)
         return result
 
     def with_recipe(self, recipe: Any) -> Graph:

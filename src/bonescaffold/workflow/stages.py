@@ -18,6 +18,7 @@ from ..design.finish import FinishedBody, finish_body
 from ..design.frame import Cylinder
 from ..design.roi import isolate_roi
 from ..kernel import composite
+from ..kernel.components import drop_small_components
 from ..kernel.levelset import LevelSet, resize
 from .graph import Stage
 from .recipe import Recipe
@@ -108,9 +109,12 @@ def envelope_stage(p: dict, sections, bone: LevelSet) -> LevelSet:
     return cavity_fill.loft(layers, frame, gu, gv, cyl, p["voxel"], p["band"])
 
 
-def _cylinder_box(p: dict, band: float) -> LevelSet:
+def _cylinder_box(p: dict, band: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """The index box of ``LevelSet.around`` the ROI cylinder (no grid allocated)."""
+    from ..kernel.levelset import index_box
+
     lo, hi = Cylinder(**p["roi"]).bounds()
-    return LevelSet.around(lo, hi, p["voxel"], band)
+    return index_box(lo, hi, p["voxel"], pad_mm=band + p["voxel"])
 
 
 def shadow_stage(p: dict, bone: LevelSet) -> LevelSet:
@@ -120,8 +124,8 @@ def shadow_stage(p: dict, bone: LevelSet) -> LevelSet:
 def bodies_stage(p: dict, envelope: LevelSet, bone: LevelSet, *shadows: LevelSet) -> Bodies:
     dirs = {k: np.asarray(d) for k, d in p["directions"].items()}
     if len(dirs) == 1:
-        solid = composite.difference(envelope, shadows[0])
-        solid, _ = approach_mod.keep_large_components(solid, np.pi / 6.0)
+        solid = approach_mod.reach(envelope, shadows[0], np.pi / 6.0)
+        solid, _ = drop_small_components(solid, np.pi / 6.0, inplace=True)
         return Bodies({"a": composite.crop_to_inside(solid)}, dirs, ["a"], None)
     cyl = Cylinder(**p["roi"])
     centre = 0.5 * (np.asarray(cyl.p0) + np.asarray(cyl.p1))
