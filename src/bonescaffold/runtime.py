@@ -14,6 +14,13 @@ each page can cost more than the computation (``benchmarks/bench_alloc.py``):
   (``M_MMAP_MAX = 0``) and keep up to 1 GiB of freed memory (``M_TRIM_THRESHOLD``), so an
   edit reuses the pages the previous one touched. The cost: the process holds on to its
   high-water mark. ``BONESCAFFOLD_MALLOC=system`` keeps glibc's defaults.
+
+One setting is about threads: our kernels open a parallel region per slice or per pass,
+hundreds per stage. OpenMP starts a region in a fraction of TBB's time, and the line-march
+sweep runs in 0.06 s with OpenMP, 0.09 s with TBB and 0.12 s with Numba's workqueue. So
+OpenMP comes first in Numba's threading-layer priority, then TBB, then workqueue. It is
+applied when bonescaffold is imported; ``NUMBA_THREADING_LAYER`` (or ``..._PRIORITY``) in
+the environment wins.
 """
 
 from __future__ import annotations
@@ -28,6 +35,16 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 #: freed memory the heap keeps for reuse instead of returning it to the kernel
 KEEP_FREED_BYTES = 2**30
+
+
+def prefer_openmp() -> None:
+    """Put OpenMP first in Numba's threading-layer priority, unless the user chose a layer."""
+    if "NUMBA_THREADING_LAYER" in os.environ or "NUMBA_THREADING_LAYER_PRIORITY" in os.environ:
+        return
+    import numba
+
+    if numba.config.THREADING_LAYER == "default":
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 
 def tune_allocation() -> bool:

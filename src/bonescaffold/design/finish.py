@@ -116,9 +116,11 @@ def finish_body(
 
     if not same_base:
         cleared = apply_clearance(_fused_on(body, plates, crop, crop), clearance_mm)
-        small, _ = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
-        solid = cleared.copy()
-        solid.values[small] = np.float32(solid.band)
+        small, n = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
+        solid = cleared  # shared when there is no speck (neither is ever changed in place)
+        if n:
+            solid = cleared.copy()
+            solid.values[small] = np.float32(solid.band)
         return done(solid, cleared)
     assert prev is not None
     return done(*_patch(prev, body, flanges, plates, crop))

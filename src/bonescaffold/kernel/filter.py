@@ -9,6 +9,7 @@ mask, a TPMS expression) into a true signed distance within the band, and it wid
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 from scipy import ndimage
 
 from ..errors import ParameterError
@@ -18,6 +19,27 @@ from .levelset import DTYPE, LevelSet, check_grid_memory, resize
 def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int, int]]:
     pad = int(np.ceil(max(grow_mm, 0.0) / ls.voxel))
     return ls.offset - pad, tuple(int(s + 2 * pad) for s in ls.shape)  # type: ignore[return-value]
+
+
+@njit(cache=True, parallel=True)
+def _negate_inside(dist, src, off):  # pragma: no cover - jitted
+    """dist → −dist where ``src`` (whose sample [0, 0, 0] is dist's ``off``) is negative;
+    outside src's box it is background (outside), so nothing changes there."""
+    nx, ny, nz = src.shape
+    ox, oy, oz = off[0], off[1], off[2]
+    mx, my, mz = dist.shape
+    for i in prange(nx):
+        x = i + ox
+        if x < 0 or x >= mx:
+            continue
+        for j in range(ny):
+            y = j + oy
+            if y < 0 or y >= my:
+                continue
+            for k in range(nz):
+                z = k + oz
+                if 0 <= z < mz and src[i, j, k] < 0:
+                    dist[x, y, z] = -dist[x, y, z]
 
 
 def rebuild(
@@ -46,9 +68,8 @@ def rebuild(
         return LevelSet.empty(offset, shape, ls.voxel, new_band)
     mesh = levelset_to_mesh(ls)
     dist = unsigned_distance(mesh, offset, shape, ls.voxel, new_band)
-    inside = resize(ls, offset, shape).values < 0
-    np.negative(dist, out=dist, where=inside)
-    return LevelSet(dist, offset, ls.voxel, new_band)
+    _negate_inside(dist, ls.values, np.asarray(ls.offset) - np.asarray(offset))
+    return LevelSet(dist, np.asarray(offset).copy(), ls.voxel, new_band)
 
 
 def redistance(ls: LevelSet) -> LevelSet:
