@@ -6,7 +6,14 @@ approach angle, cavity convexity, architecture — each as the time until the so
 its meshes are updated (what the surgeon looks at), the time until everything is (insertion
 check, porous bodies, evaluation), and the list of stages that re-ran.
 
+Each edit is made ``--reps`` times with a slightly different value (a cached result would
+otherwise answer the second time), each time from the original recipe, and the median is
+printed: single timings on a virtual machine swing by ±30 % with the cost of page faults.
+``--one-body`` runs the single-approach recipe (the geometry issue's demo) instead of the
+two-body one.
+
     .venv/bin/python benchmarks/bench_workflow.py [--voxels 0.4 0.3 0.2] [--no-porous]
+        [--reps 3] [--one-body]
 """
 
 from __future__ import annotations
@@ -19,40 +26,42 @@ import sys
 import time
 
 
-def _edits(r):
+def _edits(r, rep: int = 0):
+    """The edits, the ``rep``-th variant of each (a slightly different value)."""
     f0 = r.flange[0]
-    curve = [(x + 0.7, y, z) for x, y, z in r.guided.curves[0]]
+    e = 0.1 * rep
+    curve = [(x + 0.7 + e, y, z) for x, y, z in r.guided.curves[0]]
     ap = r.approach[0]
+    moved = tuple(tuple(c + [0, 0, 2.0 + e][i] for i, c in enumerate(p)) for p in f0.line)
     out = {
-        "flange width 8 -> 7 mm": {"flange": [f0.model_copy(update={"width": 7.0}), *r.flange[1:]]},
+        "flange width 8 -> 7 mm": {
+            "flange": [f0.model_copy(update={"width": 7.0 - e}), *r.flange[1:]]
+        },
         "flange line moved 2 mm": {
-            "flange": [
-                f0.model_copy(
-                    update={
-                        "line": tuple(
-                            tuple(c + [0, 0, 2.0][i] for i, c in enumerate(p)) for p in f0.line
-                        )
-                    }  # fmt: skip
-                ),
-                *r.flange[1:],
-            ]
+            "flange": [f0.model_copy(update={"line": moved}), *r.flange[1:]]
         },
         "guide curve moved 0.7 mm": {
             "guided": r.guided.model_copy(update={"curves": (tuple(curve),)})
         },
         "approach angle +10 deg": {
-            "approach": [ap.model_copy(update={"angle_deg": ap.angle_deg + 10.0}), *r.approach[1:]]
+            "approach": [
+                ap.model_copy(update={"angle_deg": ap.angle_deg + 10.0 + rep}),
+                *r.approach[1:],
+            ]
         },
-        "convexity 0 -> 0.3": {"cavity": r.cavity.model_copy(update={"convexity": 0.3})},
+        "convexity 0 -> 0.3": {"cavity": r.cavity.model_copy(update={"convexity": 0.3 + e})},
     }
     if r.porous:
         name = next(iter(r.porous))
         pp = r.porous[name]
         alt = (
-            {"architecture": "gyroid", "cell_size": 8.0, "thickness": 1.0, "strut_diameter": None}
+            {
+                "architecture": "gyroid", "cell_size": 8.0 + e, "thickness": 1.0,
+                "strut_diameter": None,
+            }
             if pp.architecture != "gyroid"
-            else {"architecture": "schwarz-p", "cell_size": 7.0}
-        )
+            else {"architecture": "schwarz-p", "cell_size": 7.0 + e}
+        )  # fmt: skip
         out[f"architecture {name}: {pp.architecture} -> {alt['architecture']}"] = {
             "porous": {**r.porous, name: pp.model_copy(update=alt)}
         }
@@ -69,14 +78,16 @@ def _timed(wf, targets) -> float:
     return time.perf_counter() - t0
 
 
-def one(voxel: float, porous: bool) -> dict:
+def one(voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True) -> dict:
+    import statistics
+
     from bonescaffold.workflow.demo import phantom_recipe
     from bonescaffold.workflow.run import Workflow
 
-    r = phantom_recipe(voxel=voxel, porous=porous)
+    r = phantom_recipe(voxel=voxel, porous=porous, two_bodies=two_bodies)
     rest = ["insertion"] + (["evaluation"] if porous else [])
     # JIT warm-up on a coarse copy so compile time is not counted as stage time
-    warm = Workflow(phantom_recipe(voxel=0.5, porous=porous))
+    warm = Workflow(phantom_recipe(voxel=0.5, porous=porous, two_bodies=two_bodies))
     for t in GEOMETRY + rest:
         warm.get(t)
     wf = Workflow(r)
@@ -90,13 +101,19 @@ def one(voxel: float, porous: bool) -> dict:
         "stages": timings,
         "edits": {},
     }
-    for label, update in _edits(r).items():
-        wf2 = wf.edit(r.model_copy(update=update))
-        geo = _timed(wf2, GEOMETRY)
-        full = geo + _timed(wf2, rest)
-        res["edits"][label] = (geo, full, sorted(wf2.graph.ran))
-        # the next edit starts again from the original recipe, as a surgeon trying options
-        _timed(wf, GEOMETRY + rest)
+    runs: dict[str, list] = {}
+    for rep in range(reps):
+        for label, update in _edits(r, rep).items():
+            wf2 = wf.edit(r.model_copy(update=update))
+            geo = _timed(wf2, GEOMETRY)
+            full = geo + _timed(wf2, rest)
+            runs.setdefault(label, []).append((geo, full, sorted(wf2.graph.ran)))
+            # the next edit starts again from the original recipe, as a surgeon trying options
+            _timed(wf, GEOMETRY + rest)
+    for label, rr in runs.items():
+        res["edits"][label] = (
+            statistics.median(x[0] for x in rr), statistics.median(x[1] for x in rr), rr[0][2],
+        )  # fmt: skip
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return res
 
@@ -105,15 +122,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.4, 0.3, 0.2])
     ap.add_argument("--no-porous", action="store_true")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--one-body", action="store_true")
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one is not None:
-        print(json.dumps(one(args.one, not args.no_porous)))
+        print(json.dumps(one(args.one, not args.no_porous, args.reps, not args.one_body)))
         return
     results = {}
     for h in args.voxels:
-        cmd = [sys.executable, __file__, "--one", str(h)] + (
-            ["--no-porous"] if args.no_porous else []
+        cmd = [sys.executable, __file__, "--one", str(h), "--reps", str(args.reps)]
+        cmd += (["--no-porous"] if args.no_porous else []) + (
+            ["--one-body"] if args.one_body else []
         )
         p = subprocess.run(cmd, capture_output=True, text=True, check=True)
         results[h] = json.loads(p.stdout.strip().splitlines()[-1])
@@ -132,7 +152,8 @@ def main() -> None:
         print(f"| {label} | " + " | ".join(f"{results[h][key]:.2f}" for h in hs) + " |")
     print("| peak RSS MB | " + " | ".join(f"{results[h]['peak_rss_mb']:.0f}" for h in hs) + " |")
     print(
-        "\nWarm edits: seconds until the solid scaffold and its meshes are updated, and (after /)"
+        f"\nWarm edits, median of {args.reps}: seconds until the solid scaffold and its meshes "
+        "are updated, and (after /)"
     )
     print("until everything is (insertion check, porous bodies, evaluation)\n")
     print("| edit | " + " | ".join(f"{h} mm" for h in hs) + " | stages re-run |")

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
 from ..kernel import composite
 from ..kernel.components import min_samples, small_component_mask
@@ -139,7 +140,8 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
     out_box = (crop[0] + grow, crop[1] - grow)
     out_shape = tuple(int(x) for x in out_box[1] - out_box[0])
     cleared = resize(prev.cleared, out_box[0], out_shape)
-    solid = resize(prev.solid, out_box[0], out_shape)
+    shared = prev.solid is prev.cleared  # no speck was dropped: one grid for both
+    solid = cleared if shared else resize(prev.solid, out_box[0], out_shape)
     # a plate differs from the background only where its value is below the band
     dirty = _join([_inside_box(f.plate, f.plate.band) for f in changed])
     if dirty is None:  # no flange changed, or only plates that are background everywhere
@@ -163,7 +165,20 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
     n_min = min_samples(prev.min_fragment_mm3, h)
     s_lo = np.maximum(r_lo - n_min, out_box[0]) - out_box[0]
     s_hi = np.minimum(r_hi + n_min, out_box[1]) - out_box[0]
-    small, _ = small_component_mask(cleared.values < 0, n_min, (s_lo, s_hi))
+    small, n = small_component_mask(cleared.values < 0, n_min, (s_lo, s_hi))
     ssl = tuple(slice(int(a), int(b)) for a, b in zip(s_lo, s_hi, strict=True))
-    solid.values[ssl] = np.where(small[ssl], np.float32(solid.band), cleared.values[ssl])
+    if shared and n:
+        solid = cleared.copy()
+    if not shared or n:
+        _specks_dropped(solid.values[ssl], cleared.values[ssl], small[ssl], np.float32(solid.band))
     return solid, cleared, (r_lo, r_hi)
+
+
+@njit(cache=True, parallel=True)
+def _specks_dropped(solid, cleared, small, band):  # pragma: no cover - jitted
+    """solid = band where ``small`` else cleared, on (views of) one region."""
+    nx, ny, nz = solid.shape
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                solid[i, j, k] = band if small[i, j, k] else cleared[i, j, k]

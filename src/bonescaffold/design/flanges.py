@@ -232,25 +232,31 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     # an unbalanced tree answers the many "nothing within the bound" queries ~3x faster
     tree = cKDTree(sites, balanced_tree=False, compact_nodes=False)
 
-    def height(ijk: np.ndarray, bound: float) -> np.ndarray:
-        d, _ = tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
-        return d
+    def height(ijk: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+        return tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
 
     # Coarse pass on every other sample: d is 1-Lipschitz and each sample lies within h·√3 of
-    # its coarse neighbour, so samples clearly inside the layer or clearly above it are
-    # settled from there. The plate is a sign-exact field; only the samples within a voxel of
-    # its upper face place that face (the zero crossings of their lattice edges), and those
-    # get the exact height from the fine pass.
+    # its coarse neighbour, so d ≥ d_coarse − h·√3; and d is at most the distance to the
+    # coarse neighbour's nearest site. Samples clearly inside the layer or clearly above it
+    # are settled from those bounds. The plate is a sign-exact field; only the samples within
+    # a voxel of its upper face place that face (the zero crossings of their lattice edges),
+    # and those get the exact height from the fine pass.
     coarse = (cand + 1) // 2  # index of the nearest even sample, halved
     dims = coarse.max(axis=0) + 1
     flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]
     keys, inverse = np.unique(flat, return_inverse=True)
     ck = np.stack(np.unravel_index(keys, tuple(int(x) for x in dims)), axis=1)
-    dc = height(2 * ck, reach + 2.0 * h)[inverse]
+    dc, ic = height(2 * ck, reach + 2.0 * h)
+    dc, ic = dc[inverse], ic[inverse]
+    found = ic < len(sites)
+    upper = np.full(len(cand), np.inf)
+    foot = sites[ic[found]]
+    upper[found] = np.linalg.norm((cand[found] + sup.offset) * h - foot, axis=1)
     slack = h * np.sqrt(3.0)
-    near = np.abs(dc - t) <= slack + h
-    d = np.where(dc - t < 0.0, dc + slack, np.inf)  # settled inside: an upper bound of d
-    d[near] = height(cand[near], reach)
+    settled_in = upper <= t - h  # d ≤ upper: inside the layer by more than a voxel
+    near = ~settled_in & (dc - slack <= t + h)
+    d = np.where(settled_in, upper, np.inf)
+    d[near] = height(cand[near], reach)[0]
     idx = tuple(cand.T)
     layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
     return layer
