@@ -23,8 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import ParameterError
@@ -235,18 +235,18 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     def height(ijk: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
         return tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
 
-    # Coarse pass on every other sample: d is 1-Lipschitz and each sample lies within h·√3 of
-    # its coarse neighbour, so d ≥ d_coarse − h·√3; and d is at most the distance to the
+    # Coarse pass on every third sample: d is 1-Lipschitz and each sample lies within h·√3 of
+    # its coarse neighbour (at most one sample away along each axis), so d ≥ d_coarse − h·√3; and d is at most the distance to the
     # coarse neighbour's nearest site. Samples clearly inside the layer or clearly above it
     # are settled from those bounds. The plate is a sign-exact field; only the samples within
     # a voxel of its upper face place that face (the zero crossings of their lattice edges),
     # and those get the exact height from the fine pass.
-    coarse = (cand + 1) // 2  # index of the nearest even sample, halved
+    coarse = (cand + 1) // 3  # the nearest multiple of 3, divided by 3
     dims = coarse.max(axis=0) + 1
     flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]
     keys, inverse = np.unique(flat, return_inverse=True)
     ck = np.stack(np.unravel_index(keys, tuple(int(x) for x in dims)), axis=1)
-    dc, ic = height(2 * ck, reach + 2.0 * h)
+    dc, ic = height(3 * ck, reach + 2.0 * h)
     dc, ic = dc[inverse], ic[inverse]
     found = ic < len(sites)
     upper = np.full(len(cand), np.inf)
@@ -262,17 +262,29 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     return layer
 
 
-def _oriented_box(centre, axes, half, like: LevelSet) -> LevelSet:
-    """Exact SDF of a box with orthonormal ``axes`` (3, 3) rows and half-extents, on ``like``."""
-    c, r, e = np.asarray(centre), np.asarray(axes), np.asarray(half)
-
-    def f(x, y, z):
-        dx, dy, dz = x - c[0], y - c[1], z - c[2]
-        q = [np.abs(r[i, 0] * dx + r[i, 1] * dy + r[i, 2] * dz) - e[i] for i in range(3)]
-        outside = np.sqrt(sum(np.maximum(qi, 0.0) ** 2 for qi in q))
-        return outside + np.minimum(np.maximum(np.maximum(q[0], q[1]), q[2]), 0.0)
-
-    return fields.sample_function(f, like.offset, like.shape, like.voxel, like.band)
+@njit(cache=True, parallel=True)
+def _in_oriented_box(values, off, h, centre, axes, half, band):  # pragma: no cover - jitted
+    """max(values, box) clamped, with ``box`` the exact SDF of the box with orthonormal
+    ``axes`` (rows) and ``half``-extents about ``centre``; samples at ``(off + ijk)·h``."""
+    nx, ny, nz = values.shape
+    out = np.empty((nx, ny, nz), dtype=np.float32)
+    for i in prange(nx):
+        x = (off[0] + i) * h - centre[0]
+        for j in range(ny):
+            y = (off[1] + j) * h - centre[1]
+            for k in range(nz):
+                z = (off[2] + k) * h - centre[2]
+                outside = 0.0
+                inner = -np.inf
+                for a in range(3):
+                    q = abs(axes[a, 0] * x + axes[a, 1] * y + axes[a, 2] * z) - half[a]
+                    if q > 0.0:
+                        outside += q * q
+                    inner = max(inner, q)
+                f = np.sqrt(outside) + min(inner, 0.0)
+                v = max(values[i, j, k], f)
+                out[i, j, k] = min(max(v, -band), band)
+    return out
 
 
 def build_flange(
@@ -326,8 +338,30 @@ def build_flange(
 
 def _touches(plate: LevelSet, solid: LevelSet) -> bool:
     """True when the plate's inside samples meet the body's (shared or face-adjacent)."""
-    body = resize(solid, plate.offset, plate.shape).values < 0
-    return bool((ndimage.binary_dilation(plate.values < 0) & body).any())
+    return bool(_meets(plate.values, resize(solid, plate.offset, plate.shape).values))
+
+
+@njit(cache=True)
+def _meets(a, b):  # pragma: no cover - jitted
+    """Some sample inside ``a`` is inside ``b`` or face-adjacent to a sample inside ``b``."""
+    nx, ny, nz = a.shape
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if a[i, j, k] >= 0:
+                    continue
+                if b[i, j, k] < 0:
+                    return True
+                if (
+                    (i > 0 and b[i - 1, j, k] < 0)
+                    or (i + 1 < nx and b[i + 1, j, k] < 0)
+                    or (j > 0 and b[i, j - 1, k] < 0)
+                    or (j + 1 < ny and b[i, j + 1, k] < 0)
+                    or (k > 0 and b[i, j, k - 1] < 0)
+                    or (k + 1 < nz and b[i, j, k + 1] < 0)
+                ):
+                    return True
+    return False
 
 
 def _screw_holes(params: FlangeParams, proj, normals) -> np.ndarray:
@@ -371,9 +405,10 @@ def _solid_region(params: FlangeParams, proj, normals, plate: LevelSet, solid: L
     reach = np.abs(axes).T @ half  # half-extents of the oriented box's axis-aligned bounds
     off, shape = index_box(centre - reach, centre + reach, solid.voxel, pad_mm=solid.band)
     local = resize(solid, off, shape)
-    boxed = _oriented_box(centre, axes, half, local)
-    root = composite.intersection(local, boxed)
-    return composite.union(plate, root)
+    root = _in_oriented_box(
+        local.values, local.offset, local.voxel, centre, axes, half, np.float32(local.band)
+    )
+    return composite.union(plate, LevelSet(root, local.offset, local.voxel, local.band))
 
 
 def add_flanges(solid: LevelSet, flanges: list[Flange]) -> tuple[LevelSet, LevelSet | None]:
