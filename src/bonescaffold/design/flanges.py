@@ -235,12 +235,13 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     def height(ijk: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
         return tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
 
-    # Coarse pass on every third sample: d is 1-Lipschitz and each sample lies within h·√3 of
-    # its coarse neighbour (at most one sample away along each axis), so d ≥ d_coarse − h·√3; and d is at most the distance to the
-    # coarse neighbour's nearest site. Samples clearly inside the layer or clearly above it
-    # are settled from those bounds. The plate is a sign-exact field; only the samples within
-    # a voxel of its upper face place that face (the zero crossings of their lattice edges),
-    # and those get the exact height from the fine pass.
+    # Coarse pass on every third sample: d is 1-Lipschitz and each sample lies within h·√3
+    # of its coarse neighbour (at most one sample away along each axis), so
+    # d ≥ d_coarse − h·√3; and d is at most the distance to the coarse neighbour's nearest
+    # site. Samples clearly inside the layer or clearly above it are settled from those
+    # bounds. The plate is a sign-exact field; only the samples within a voxel of its upper
+    # face place that face (the zero crossings of their lattice edges), and those get the
+    # exact height from the fine pass.
     coarse = (cand + 1) // 3  # the nearest multiple of 3, divided by 3
     dims = coarse.max(axis=0) + 1
     flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]

@@ -86,36 +86,20 @@ def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
 
 
 @njit(cache=True, parallel=True)
-def _early_body(env, sf, late, band):  # pragma: no cover - jitted
-    """F = max(env, −sh_F, −L), clamped: all F can reach that L did not take."""
+def _minus_all(env, a, b, c, margin, band):  # pragma: no cover - jitted
+    """max(env, −a, −b, margin − c), clamped: the envelope minus three solids (the last one
+    grown by ``margin``). L = env − sh_L − F0 − (blocked + margin); F = env − sh_F − L."""
     nx, ny, nz = env.shape
     out = np.empty((nx, ny, nz), dtype=np.float32)
     for i in prange(nx):
         for j in range(ny):
             for k in range(nz):
                 v = env[i, j, k]
-                w = -sf[i, j, k]
+                w = -a[i, j, k]
                 v = w if w > v else v
-                w = -late[i, j, k]
+                w = -b[i, j, k]
                 v = w if w > v else v
-                out[i, j, k] = min(max(v, -band), band)
-    return out
-
-
-@njit(cache=True, parallel=True)
-def _late_body(env, sl, f0, blocked, margin, band):  # pragma: no cover - jitted
-    """L = max(env, −sh_L, −F0, −(blocked − margin)), clamped."""
-    nx, ny, nz = env.shape
-    out = np.empty((nx, ny, nz), dtype=np.float32)
-    for i in prange(nx):
-        for j in range(ny):
-            for k in range(nz):
-                v = env[i, j, k]
-                w = -sl[i, j, k]
-                v = w if w > v else v
-                w = -f0[i, j, k]
-                v = w if w > v else v
-                w = margin - blocked[i, j, k]
+                w = margin - c[i, j, k]
                 v = w if w > v else v
                 out[i, j, k] = min(max(v, -band), band)
     return out
@@ -179,13 +163,15 @@ def split_bodies(
     )  # fmt: skip
     blocked = sweep(f0, dirs[later], box=envelope)
     # half a voxel between the seated F and L's path, so the meshes do not touch
-    late = _late_body(
+    late = _minus_all(
         envelope.values, sub[later], f0.values, blocked.values, np.float32(0.5 * h),
         np.float32(band),
     )  # fmt: skip
     late = LevelSet(late, envelope.offset.copy(), h, band)
     late, _ = drop_small_components(late, min_fragment_mm3, inplace=True)
-    early = _early_body(envelope.values, sub[first], late.values, np.float32(band))
+    early = _minus_all(
+        envelope.values, sub[first], late.values, late.values, np.float32(0.0), np.float32(band)
+    )
     early = LevelSet(early, envelope.offset.copy(), h, band)
     early, _ = drop_small_components(early, min_fragment_mm3, inplace=True)
     bodies = {first: early, later: late}
