@@ -87,15 +87,20 @@ def _slice_sample(src, kb, x, y, rect, far):  # pragma: no cover - jitted
 
 
 @njit(cache=True, parallel=True)
-def _near_rects(src, far):  # pragma: no cover - jitted
+def _near_rects(src, far, u0, nu, v0, nv, a, b):  # pragma: no cover - jitted
     """Per slice k of ``src`` (axis 2): [i_lo, i_hi, j_lo, j_hi] of the values below ``far``
-    (an empty slice gets lo > hi)."""
+    within the footprint of the lines (u + a·k, v + b·k), u in [u0, u0 + nu), v likewise:
+    nothing outside it is ever sampled. An empty slice gets lo > hi."""
     n0, n1, n2 = src.shape
     rect = np.empty((n2, 4), dtype=np.float64)
     for k in prange(n2):
+        i0 = max(int(np.floor(u0 + a * k)) - 1, 0)
+        i1 = min(int(np.ceil(u0 + nu - 1 + a * k)) + 2, n0)
+        j0 = max(int(np.floor(v0 + b * k)) - 1, 0)
+        j1 = min(int(np.ceil(v0 + nv - 1 + b * k)) + 2, n1)
         ilo, ihi, jlo, jhi = n0, -1, n1, -1
-        for i in range(n0):
-            for j in range(n1):
+        for i in range(i0, i1):
+            for j in range(j0, j1):
                 if src[i, j, k] < far:
                     ilo = min(ilo, i)
                     ihi = max(ihi, i)
@@ -106,6 +111,22 @@ def _near_rects(src, far):  # pragma: no cover - jitted
         rect[k, 2] = jlo
         rect[k, 3] = jhi
     return rect
+
+
+@njit(cache=True, inline="always")
+def _active_lines(rect, kb, step, a, u0, nu, lo_col, hi_col):  # pragma: no cover - jitted
+    """[first, last] line index along one lateral axis whose sample at slice kb − step, kb or
+    kb + step falls near ``rect``'s columns ``lo_col``/``hi_col`` (axis offset a per slice);
+    other lines only ever see far values there, which change nothing."""
+    n2 = rect.shape[0]
+    lo, hi = np.inf, -np.inf
+    for kk in (kb - step, kb, kb + step):
+        if 0 <= kk < n2 and rect[kk, lo_col] <= rect[kk, hi_col]:
+            lo = min(lo, rect[kk, lo_col] - 2.0 - a * kk)
+            hi = max(hi, rect[kk, hi_col] + 2.0 - a * kk)
+    if lo > hi:
+        return 0, -1
+    return max(int(np.floor(lo)) - u0, 0), min(int(np.ceil(hi)) - u0, nu - 1)
 
 
 @njit(cache=True, parallel=True)
@@ -133,9 +154,13 @@ def _march(
     kb = k_first
     while True:
         kn = kb + step  # look one slice ahead to bound the dip before this one
-        for iu in prange(nu):
+        # a line whose samples at kb − step, kb and kb + step are all far keeps its state and
+        # its (far) history: only the lines near this slice's bone are visited
+        iu0, iu1 = _active_lines(rect, kb, step, a, u0, nu, 0, 1)
+        iv0, iv1 = _active_lines(rect, kb, step, b, v0, nv, 2, 3)
+        for iu in prange(iu0, iu1 + 1):
             u = iu + u0
-            for iv in range(nv):
+            for iv in range(iv0, iv1 + 1):
                 if state[iu, iv] <= -far:
                     continue  # deep inside: nothing can lower it
                 c = _slice_sample(src, kn, u + a * kn, iv + v0 + b * kn, rect, far)
@@ -233,8 +258,9 @@ def sweep(
     nu, nv = int(np.ceil(us.max())) + 2 - u0, int(np.ceil(vs.max())) + 2 - v0
     s = ls.voxel * float(np.linalg.norm([a, b, 1.0]))
     far = float(ls.band)
+    rect = _near_rects(src, far, u0, nu, v0, nv, a, b)
     _march(
-        src, _near_rects(src, far), out, int(off[0]), int(off[1]), int(off[2]), a, b, step,
+        src, rect, out, int(off[0]), int(off[1]), int(off[2]), a, b, step,
         u0, v0, nu, nv, int(k_first), int(k_last), s, far,
     )  # fmt: skip
     return LevelSet(out_values, box_offset.copy(), ls.voxel, ls.band)
