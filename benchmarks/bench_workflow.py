@@ -94,6 +94,7 @@ def one(voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True) -> d
     t_solid = _timed(wf, GEOMETRY)
     t_rest = _timed(wf, rest)
     timings = dict(wf.graph.timings)
+    rss_cold = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res = {
         "cold_s": t_solid + t_rest,
         "solid_cold_s": t_solid,
@@ -114,6 +115,7 @@ def one(voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True) -> d
         res["edits"][label] = (
             statistics.median(x[0] for x in rr), statistics.median(x[1] for x in rr), rr[0][2],
         )  # fmt: skip
+    res["peak_rss_cold_mb"] = rss_cold
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return res
 
@@ -150,7 +152,11 @@ def main() -> None:
         ("cold_s", "**whole recipe**"),
     ):
         print(f"| {label} | " + " | ".join(f"{results[h][key]:.2f}" for h in hs) + " |")
-    print("| peak RSS MB | " + " | ".join(f"{results[h]['peak_rss_mb']:.0f}" for h in hs) + " |")
+    for key, label in (
+        ("peak_rss_cold_mb", "peak RSS MB, cold run"),
+        ("peak_rss_mb", "peak RSS MB, after the edits (all results cached)"),
+    ):
+        print(f"| {label} | " + " | ".join(f"{results[h][key]:.0f}" for h in hs) + " |")
     print(
         f"\nWarm edits, median of {args.reps}: seconds until the solid scaffold and its meshes "
         "are updated, and (after /)"
