@@ -69,3 +69,26 @@ def test_support_is_the_union_where_sampled(ball_and_block):
     assert np.allclose(sup.sample(pts), np.minimum(want, sup.band))
     box = sup.box(np.array([-64, -64, -64]), (129, 129, 129))  # lattice indices: ±16 mm
     assert np.allclose(box.sample(pts), np.minimum(want, sup.band), atol=1e-5)
+
+
+def test_a_plate_past_the_shadow_grid_is_still_trimmed(ball_and_block):
+    """The workflow's shadow grid covers the ROI box only. A plate beyond it must still be
+    trimmed: :class:`Shadow` sweeps the bone over the plate's own box there."""
+    from bonescaffold.design.approach import Shadow
+    from bonescaffold.kernel.levelset import LevelSet
+    from bonescaffold.kernel.sweep import sweep
+
+    bone, _ = ball_and_block
+    sup = flanges.support_surface(bone)
+    line = ((R + 0.3, -6.0, 0.0), (R + 0.3, 6.0, 0.0))  # on the ball's +x side
+    p = flanges.FlangeParams(line=line, width=6.0, thickness=2.0, root=0.0)
+    d = np.array([1.0, 0.0, 0.0])  # the ball's shadow runs along +x, over the whole plate
+    far = LevelSet.empty(np.array([-60, -10, -10]), (20, 20, 20), H, bone.band)  # x < 0 only
+    grid = sweep(bone, d, far)
+    untrimmed = flanges.build_flange(p, sup, bone, shadow=grid)  # the bare grid misses it
+    assert np.any(untrimmed.plate.values < 0)
+    with pytest.raises(ParameterError, match="empty after trimming"):
+        flanges.build_flange(p, sup, bone, shadow=Shadow(grid, bone, d))
+    # and where the grid does cover a box, it is used as it is
+    box = (np.array([-55, -5, -5]), (10, 10, 10))
+    assert Shadow(grid, bone, d).on(*box) is grid

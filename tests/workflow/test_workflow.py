@@ -3,6 +3,7 @@
 import json
 import textwrap
 
+import numpy as np
 import pytest
 
 from bonescaffold.cli import main
@@ -243,3 +244,21 @@ def test_architecture_edit_reruns_only_porous(porous_run):
     wf2.get("check_porous_mesh_a")
     wf2.get("check_solid_mesh_a")
     assert "check_porous_mesh_a" in wf2.graph.ran and "check_solid_mesh_a" not in wf2.graph.ran
+
+
+def test_flange_plates_are_trimmed_by_the_shadow_past_the_roi_box(warm):
+    """No plate sample lies in its body's shadow, over the plate's whole box. The phantom's
+    proximal plate reaches past the shadow stage's grid (the ROI box); the design test with
+    a ball checks that the trimming there really comes from a fresh sweep."""
+    from bonescaffold.kernel.sweep import sweep
+
+    bodies = warm.get("bodies")
+    past = 0
+    for i, fp in enumerate(warm.recipe.flange):
+        plate = warm.get(f"flange_{i}").plate
+        grid = warm.get(f"shadow_{fp.body}")
+        hi, ghi = plate.offset + np.asarray(plate.shape), grid.offset + np.asarray(grid.shape)
+        past += int(np.any(plate.offset < grid.offset) or np.any(hi > ghi))
+        sh = sweep(warm.get("bone"), bodies.directions[fp.body], box=plate)
+        assert not np.any((plate.values < 0) & (sh.values < 0)), i
+    assert past  # the case this is about really occurs

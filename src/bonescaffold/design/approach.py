@@ -9,6 +9,8 @@ would cut off disappear by construction.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numba import njit, prange
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -169,6 +171,23 @@ def reach(envelope: LevelSet, sh: LevelSet, min_fragment_mm3: float = 0.0) -> Le
     if box is None:
         return LevelSet.empty(envelope.offset, (2, 2, 2), envelope.voxel, envelope.band)
     return composite.difference(resize(envelope, *box), sh)
+
+
+@dataclass(frozen=True)
+class Shadow:
+    """A body's bone shadow: the grid computed for the ROI box, and the sweep itself for any
+    box that grid does not cover (a flange plate reaching past the cylinder)."""
+
+    grid: LevelSet
+    bone: LevelSet
+    direction: np.ndarray
+
+    def on(self, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
+        """The shadow covering the index box (offset, shape)."""
+        lo = np.asarray(offset) - self.grid.offset
+        if np.all(lo >= 0) and np.all(lo + np.asarray(shape) <= np.asarray(self.grid.shape)):
+            return self.grid
+        return sweep(self.bone, self.direction, box=(np.asarray(offset), tuple(shape)))
 
 
 def keep_large_components(ls: LevelSet, min_volume_mm3: float) -> tuple[LevelSet, int]:

@@ -31,6 +31,7 @@ from ..errors import ParameterError
 from ..kernel import composite, fields
 from ..kernel.levelset import LevelSet, index_box, resize
 from ..kernel.volume_to_mesh import surface_points
+from .approach import Shadow
 from .frame import rotate
 
 #: how far (mm) a loosely placed line may lie from the surface
@@ -292,12 +293,14 @@ def build_flange(
     params: FlangeParams,
     support: Support,
     solid: LevelSet,
-    shadow: LevelSet | None = None,
+    shadow: LevelSet | Shadow | None = None,
 ) -> Flange:
     """One flange on ``support`` (bone ∪ scaffold bodies, :func:`support_surface`).
 
     ``shadow`` is the body's bone shadow (its approach); the plate is trimmed by it so that
-    the flange does not stop its body from sliding in.
+    the flange does not stop its body from sliding in. A :class:`~.approach.Shadow` covers
+    the whole plate even where it reaches past the grid computed for the ROI; a bare level
+    set trims only where it has samples.
     """
     t = params.thickness
     proj = project_line(support, params.line)
@@ -321,6 +324,8 @@ def build_flange(
     for p0, p1 in holes:
         hole = fields.cylinder(p0, p1, 0.5 * params.screw_diameter, plate.voxel, band=plate.band)
         plate = composite.difference(plate, hole)
+    if isinstance(shadow, Shadow):
+        shadow = shadow.on(plate.offset, plate.shape)
     if shadow is not None:
         plate = composite.difference(plate, shadow)
     if plate.is_empty:

@@ -141,10 +141,11 @@ def bodies_stage(p: dict, envelope: LevelSet, bone: LevelSet, *shadows: LevelSet
 
 
 def flange_stage(p: dict, bone: LevelSet, bodies: Bodies, shadow: LevelSet) -> flanges.Flange:
-    """One flange on bone ∪ bodies, trimmed by its body's shadow (computed in its own box)."""
+    """One flange on bone ∪ bodies, trimmed by its body's shadow over the whole plate."""
     fp = flanges.FlangeParams(**p["flange"])
     support = flanges.support_surface(bone, *bodies.solids.values())
-    return flanges.build_flange(fp, support, bodies.solids[fp.body], shadow=shadow)
+    sh = approach_mod.Shadow(shadow, bone, bodies.directions[fp.body])
+    return flanges.build_flange(fp, support, bodies.solids[fp.body], shadow=sh)
 
 
 def solid_body_stage(p: dict, bodies: Bodies, *flange_list, prev=None) -> FinishedBody:
