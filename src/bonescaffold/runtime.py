@@ -20,7 +20,9 @@ hundreds per stage. OpenMP starts a region in a fraction of TBB's time, and the 
 sweep runs in 0.06 s with OpenMP, 0.09 s with TBB and 0.12 s with Numba's workqueue. So
 OpenMP comes first in Numba's threading-layer priority, then TBB, then workqueue. It is
 applied when bonescaffold is imported; ``NUMBA_THREADING_LAYER`` (or ``..._PRIORITY``) in
-the environment wins.
+the environment wins. GNU OpenMP is thread-safe but not fork-safe: a program that forks
+worker processes after running our kernels should use the ``spawn`` start method (or set
+``NUMBA_THREADING_LAYER=tbb``).
 """
 
 from __future__ import annotations
