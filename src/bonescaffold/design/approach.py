@@ -123,12 +123,17 @@ def _row_bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
+def _covers(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> bool:
+    lo = np.asarray(offset) - ls.offset
+    return bool(np.all(lo >= 0) and np.all(lo + np.asarray(shape) <= np.asarray(ls.shape)))
+
+
 def on_box(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     """``ls``'s values on the index box (offset, shape): a view when ``ls`` covers it, else a
     resampled copy (background outside ``ls``)."""
-    lo = np.asarray(offset) - ls.offset
-    hi = lo + np.asarray(shape)
-    if np.all(lo >= 0) and np.all(hi <= np.asarray(ls.shape)):
+    if _covers(ls, offset, shape):
+        lo = np.asarray(offset) - ls.offset
+        hi = lo + np.asarray(shape)
         return ls.values[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     return resize(ls, offset, shape).values
 
@@ -184,8 +189,7 @@ class Shadow:
 
     def on(self, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
         """The shadow covering the index box (offset, shape)."""
-        lo = np.asarray(offset) - self.grid.offset
-        if np.all(lo >= 0) and np.all(lo + np.asarray(shape) <= np.asarray(self.grid.shape)):
+        if _covers(self.grid, offset, shape):
             return self.grid
         return sweep(self.bone, self.direction, box=(np.asarray(offset), tuple(shape)))
 
