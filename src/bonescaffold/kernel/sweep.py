@@ -8,8 +8,10 @@ module needs.
 The lines are marched slice by slice along the lattice axis closest to d (a shear-warp
 traversal). Each line keeps its own running minimum, so f is interpolated once per line and
 slice, and the result once per output voxel. There is no interpolation of interpolated values,
-so nothing diffuses along the sweep, however long it is. The doubling scheme this replaced
-needed ~11 trilinear passes over the whole box.
+so nothing diffuses along the sweep, however long it is. A line is only visited in the slices
+where it passes near the solid (its per-slice rectangle of near values); elsewhere its state
+cannot change. The doubling scheme this replaced needed ~11 trilinear passes over the whole
+box (``benchmarks/bench_sweep.py`` runs both).
 
 Between two slices a line travels ``s = h·|d|/|d_k|`` (h to √3·h), and f can dip below both
 end samples in that gap where the line passes a bone feature. There f is convex along the line,
