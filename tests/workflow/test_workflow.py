@@ -83,6 +83,9 @@ def test_flange_edit_patches_to_exactly_the_cold_result(edit):
     wf = Workflow(r)
     wf.get("solids")
     f0 = r.flange[0]
+    # the body has dropped specks: the patch puts them back, re-decides the ones near the
+    # plates and keeps the rest
+    assert len(wf.get(f"solid_{f0.body}").specks) > 0
     new = {
         "width": f0.model_copy(update={"width": 6.0}),
         "move up": _moved(f0, 3.0),

@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
 
 from ..kernel import composite
 from ..kernel.components import min_samples, small_component_mask
@@ -32,7 +31,8 @@ class FinishedBody:
 
     solid: LevelSet  # final solid scaffold (flanges fused, clearance, specks dropped)
     region: LevelSet | None  # union of the flanges' solid regions (kept solid when porous)
-    cleared: LevelSet  # the solid before specks were dropped
+    specks: np.ndarray  # (k, 3) lattice indices of the samples dropped as specks
+    speck_values: np.ndarray  # (k,) their values before they were dropped (the cleared field)
     body: LevelSet  # the input body
     body_box: Box | None  # index bounds of the body's inside samples
     crop: Box  # the box body ∪ plates was cropped to before the clearance
@@ -109,26 +109,37 @@ def finish_body(
     body_box = prev.body_box if same_base else _inside_box(body)
     crop = _crop_box(body, body_box, plates)
 
-    def done(solid: LevelSet, cleared: LevelSet, patched: Box | None = None) -> FinishedBody:
+    def done(solid: LevelSet, specks, values, patched: Box | None = None) -> FinishedBody:
         return FinishedBody(
-            solid, region, cleared, body, body_box, crop, tuple(flanges), clearance_mm, frag,
-            patched,
+            solid, region, specks, values, body, body_box, crop, tuple(flanges), clearance_mm,
+            frag, patched,
         )  # fmt: skip
 
     if not same_base:
         cleared = apply_clearance(_fused_on(body, plates, crop, crop), clearance_mm)
         small, n = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
-        solid = cleared  # shared when there is no speck (neither is ever changed in place)
-        if n:
-            solid = cleared.copy()
-            solid.values[small] = np.float32(solid.band)
-        return done(solid, cleared)
+        specks = _drop(cleared, small, np.zeros(3, dtype=np.int64)) if n else _NONE
+        return done(cleared, *specks)
     assert prev is not None
     return done(*_patch(prev, body, flanges, plates, crop))
 
 
+#: no specks: (k, 3) lattice indices and (k,) values with k = 0
+_NONE = (np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.float32))
+
+
+def _drop(ls: LevelSet, small: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Set ``ls`` to the background where ``small`` (a mask of a sub-box of ``ls`` starting
+    at local index ``at``); returns those samples' lattice indices and former values."""
+    idx = np.argwhere(small)
+    sub = ls.values[tuple(slice(int(a), int(a) + n) for a, n in zip(at, small.shape, strict=True))]
+    values = sub[small]
+    sub[small] = np.float32(ls.band)
+    return idx + at + ls.offset, values
+
+
 def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
-    """(solid, cleared, patched box) for new flanges on the body of ``prev``."""
+    """(solid, specks, speck values, patched box) for new flanges on the body of ``prev``."""
     old = {id(f): f for f in prev.flanges}
     new = {id(f): f for f in flanges}
     changed = [f for k, f in old.items() if k not in new] + [
@@ -136,49 +147,43 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
     ]
     h = body.voxel
     # the cleared grid's box: the crop box grown as the clearance's rebuild grows it
-    grow = prev.cleared.offset - prev.crop[0]
+    grow = prev.solid.offset - prev.crop[0]
     out_box = (crop[0] + grow, crop[1] - grow)
     out_shape = tuple(int(x) for x in out_box[1] - out_box[0])
-    cleared = resize(prev.cleared, out_box[0], out_shape)
-    shared = prev.solid is prev.cleared  # no speck was dropped: one grid for both
-    solid = cleared if shared else resize(prev.solid, out_box[0], out_shape)
+    # the previous cleared field on the new box: its solid with the specks put back
+    work = resize(prev.solid, out_box[0], out_shape)
+    local = prev.specks - out_box[0]
+    held = np.all((local >= 0) & (local < np.asarray(out_shape)), axis=1)
+    local, held_values = local[held], prev.speck_values[held]
     # a plate differs from the background only where its value is below the band
     dirty = _join([_inside_box(f.plate, f.plate.band) for f in changed])
-    if dirty is None:  # no flange changed, or only plates that are background everywhere
-        return solid, cleared, None
     # samples whose cleared value can change: within the rebuild's reach of a changed plate.
     # Where the crop box moved, the samples entering or leaving it are far-field (the crop
     # keeps the band + 2 samples around the inside), so they hold the background either way.
-    reach = int(np.ceil((prev.cleared.band + abs(prev.clearance_mm)) / h)) + 3
-    r_lo = np.maximum(dirty[0] - reach, out_box[0])
-    r_hi = np.minimum(dirty[1] + reach, out_box[1])
-    if np.any(r_hi <= r_lo):
-        return solid, cleared, None
+    reach = int(np.ceil((prev.solid.band + abs(prev.clearance_mm)) / h)) + 3
+    if dirty is not None:
+        r_lo = np.maximum(dirty[0] - reach, out_box[0])
+        r_hi = np.minimum(dirty[1] + reach, out_box[1])
+    if dirty is None or np.any(r_hi <= r_lo):  # nothing changed that the body sees
+        return work, local + out_box[0], held_values, None
+    work.values[tuple(local.T)] = held_values
     src = (r_lo - reach, r_hi + reach)
     r_shape = tuple(int(x) for x in r_hi - r_lo)
     win = apply_clearance(_fused_on(body, plates, crop, src), prev.clearance_mm, (r_lo, r_shape))
     sl = tuple(
         slice(int(a - o), int(b - o)) for a, b, o in zip(r_lo, r_hi, out_box[0], strict=True)
     )
-    cleared.values[sl] = win.values
-    # specks: exact for every sample within the speck size of the recomputed box
+    work.values[sl] = win.values
+    # specks: exact for every sample within the speck size of the recomputed box; the old
+    # ones outside it are unchanged and stay dropped
     n_min = min_samples(prev.min_fragment_mm3, h)
     s_lo = np.maximum(r_lo - n_min, out_box[0]) - out_box[0]
     s_hi = np.minimum(r_hi + n_min, out_box[1]) - out_box[0]
-    small, n = small_component_mask(cleared.values < 0, n_min, (s_lo, s_hi))
+    small, n = small_component_mask(work.values < 0, n_min, (s_lo, s_hi))
+    outside = np.any((local < s_lo) | (local >= s_hi), axis=1)
+    kept, kept_values = local[outside], held_values[outside]
+    work.values[tuple(kept.T)] = np.float32(work.band)
     ssl = tuple(slice(int(a), int(b)) for a, b in zip(s_lo, s_hi, strict=True))
-    if shared and n:
-        solid = cleared.copy()
-    if not shared or n:
-        _specks_dropped(solid.values[ssl], cleared.values[ssl], small[ssl], np.float32(solid.band))
-    return solid, cleared, (r_lo, r_hi)
-
-
-@njit(cache=True, parallel=True)
-def _specks_dropped(solid, cleared, small, band):  # pragma: no cover - jitted
-    """solid = band where ``small`` else cleared, on (views of) one region."""
-    nx, ny, nz = solid.shape
-    for i in prange(nx):
-        for j in range(ny):
-            for k in range(nz):
-                solid[i, j, k] = band if small[i, j, k] else cleared[i, j, k]
+    fresh, fresh_values = _drop(work, small[ssl], s_lo) if n else _NONE
+    specks = np.concatenate([kept + out_box[0], fresh])
+    return work, specks, np.concatenate([kept_values, fresh_values]), (r_lo, r_hi)
