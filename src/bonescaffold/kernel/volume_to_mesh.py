@@ -655,29 +655,68 @@ def levelset_to_mesh(
     return Mesh(verts, faces)
 
 
+@nb.njit(cache=True, parallel=True)
+def _crossing_counts(f, a):  # pragma: no cover - jitted
+    """Per index i along axis 0: the lattice edges along axis ``a`` whose ends differ in sign."""
+    nx, ny, nz = f.shape
+    di, dj, dk = int(a == 0), int(a == 1), int(a == 2)
+    counts = np.zeros(nx, dtype=np.int64)
+    for i in nb.prange(nx - di):
+        c = 0
+        for j in range(ny - dj):
+            for k in range(nz - dk):
+                if (f[i, j, k] < 0) != (f[i + di, j + dj, k + dk] < 0):
+                    c += 1
+        counts[i] = c
+    return counts
+
+
+@nb.njit(cache=True, parallel=True)
+def _crossing_points(f, a, starts, off, h, out):  # pragma: no cover - jitted
+    """The crossings counted by :func:`_crossing_counts`, in C order, into ``out`` (mm)."""
+    nx, ny, nz = f.shape
+    di, dj, dk = int(a == 0), int(a == 1), int(a == 2)
+    for i in nb.prange(nx - di):
+        q = starts[i]
+        for j in range(ny - dj):
+            for k in range(nz - dk):
+                v0 = np.float64(f[i, j, k])
+                v1 = np.float64(f[i + di, j + dj, k + dk])
+                if (v0 < 0) != (v1 < 0):
+                    x = np.float64(i + off[0])
+                    y = np.float64(j + off[1])
+                    z = np.float64(k + off[2])
+                    t = v0 / (v0 - v1)
+                    if a == 0:
+                        x += t
+                    elif a == 1:
+                        y += t
+                    else:
+                        z += t
+                    out[q, 0] = x * h
+                    out[q, 1] = y * h
+                    out[q, 2] = z * h
+                    q += 1
+
+
 def surface_points(ls: LevelSet, iso: float = 0.0) -> np.ndarray:
     """Points (m, 3), mm, where the zero level crosses the lattice edges (linear interpolation).
 
     These are the marching-cubes vertices without the triangles: a dense sampling of the
     surface (no surface point is farther than about one voxel from one), cheap to get from any
-    box and a good site set for closest-point queries (cKDTree).
+    box and a good site set for closest-point queries (cKDTree). Ordered by edge axis, then by
+    lattice index (C order).
     """
     f = ls.values if iso == 0.0 else ls.values - np.float32(iso)
-    neg = f < 0
-    h = ls.voxel
-    out = []
+    off = np.asarray(ls.offset, dtype=np.int64)
+    parts = []
     for a in range(3):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[a], hi[a] = slice(0, -1), slice(1, None)
-        ijk = np.argwhere(neg[tuple(lo)] != neg[tuple(hi)])
-        if len(ijk) == 0:
+        counts = _crossing_counts(f, a)
+        n = int(counts.sum())
+        if n == 0:
             continue
-        v0 = f[tuple(ijk.T)].astype(np.float64)
-        nxt = ijk.copy()
-        nxt[:, a] += 1
-        v1 = f[tuple(nxt.T)].astype(np.float64)
-        p = (ijk + ls.offset).astype(np.float64)
-        p[:, a] += v0 / (v0 - v1)
-        out.append(p * h)
-    return np.concatenate(out) if out else np.empty((0, 3))
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pts = np.empty((n, 3), dtype=np.float64)
+        _crossing_points(f, a, starts, off, float(ls.voxel), pts)
+        parts.append(pts)
+    return np.concatenate(parts) if parts else np.empty((0, 3))
