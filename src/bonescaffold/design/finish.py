@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
 from ..kernel import composite
 from ..kernel.components import min_samples, small_component_mask
@@ -130,12 +131,43 @@ _NONE = (np.zeros((0, 3), dtype=np.int64), np.zeros(0, dtype=np.float32))
 
 def _drop(ls: LevelSet, small: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Set ``ls`` to the background where ``small`` (a mask of a sub-box of ``ls`` starting
-    at local index ``at``); returns those samples' lattice indices and former values."""
-    idx = np.argwhere(small)
+    at local index ``at``); returns those samples' lattice indices and former values, in C
+    order."""
     sub = ls.values[tuple(slice(int(a), int(a) + n) for a, n in zip(at, small.shape, strict=True))]
-    values = sub[small]
-    sub[small] = np.float32(ls.band)
+    counts = _row_counts(small)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    n = int(counts.sum())
+    idx = np.empty((n, 3), dtype=np.int64)
+    values = np.empty(n, dtype=np.float32)
+    _take_and_clear(sub, small, starts, np.float32(ls.band), idx, values)
     return idx + at + ls.offset, values
+
+
+@njit(cache=True, parallel=True)
+def _row_counts(mask):  # pragma: no cover - jitted
+    counts = np.zeros(mask.shape[0], dtype=np.int64)
+    for i in prange(mask.shape[0]):
+        c = 0
+        for j in range(mask.shape[1]):
+            for k in range(mask.shape[2]):
+                if mask[i, j, k]:
+                    c += 1
+        counts[i] = c
+    return counts
+
+
+@njit(cache=True, parallel=True)
+def _take_and_clear(values, mask, starts, band, idx, out):  # pragma: no cover - jitted
+    """idx/out = (i, j, k) and value of every masked sample (C order); then value = band."""
+    for i in prange(mask.shape[0]):
+        q = starts[i]
+        for j in range(mask.shape[1]):
+            for k in range(mask.shape[2]):
+                if mask[i, j, k]:
+                    idx[q, 0], idx[q, 1], idx[q, 2] = i, j, k
+                    out[q] = values[i, j, k]
+                    values[i, j, k] = band
+                    q += 1
 
 
 def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
