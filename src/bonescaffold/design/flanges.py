@@ -238,8 +238,8 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
 
     # Coarse pass on every third sample: d is 1-Lipschitz and each sample lies within h·√3
     # of its coarse neighbour (at most one sample away along each axis), so
-    # d ≥ d_coarse − h·√3; and d is at most the distance to the coarse neighbour's nearest
-    # site. Samples clearly inside the layer or clearly above it are settled from those
+    # d ≥ d_coarse − |x − x_coarse|; and d is at most the distance to the coarse neighbour's
+    # nearest site. Samples clearly inside the layer or clearly above it are settled from those
     # bounds. The plate is a sign-exact field; only the samples within a voxel of its upper
     # face place that face (the zero crossings of their lattice edges), and those get the
     # exact height from the fine pass.
@@ -254,10 +254,13 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     upper = np.full(len(cand), np.inf)
     foot = sites[ic[found]]
     upper[found] = np.linalg.norm((cand[found] + sup.offset) * h - foot, axis=1)
-    slack = h * np.sqrt(3.0)
+    # each sample's own distance to its coarse neighbour (0, h, h·√2 or h·√3)
+    slack = h * np.sqrt(((cand - 3 * coarse) ** 2).sum(axis=1))
     settled_in = upper <= t - h  # d ≤ upper: inside the layer by more than a voxel
-    near = ~settled_in & (dc - slack <= t + h)
+    on_coarse = slack == 0.0  # the coarse sample itself: its height is already exact
+    near = ~settled_in & ~on_coarse & (dc - slack <= t + h)
     d = np.where(settled_in, upper, np.inf)
+    d[on_coarse] = dc[on_coarse]
     d[near] = height(cand[near], reach)[0]
     idx = tuple(cand.T)
     layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
