@@ -194,11 +194,6 @@ class Shadow:
         return sweep(self.bone, self.direction, box=(np.asarray(offset), tuple(shape)))
 
 
-def keep_large_components(ls: LevelSet, min_volume_mm3: float) -> tuple[LevelSet, int]:
-    """Drop inside components smaller than ``min_volume_mm3``; returns (result, n dropped)."""
-    return drop_small_components(ls, min_volume_mm3)
-
-
 def solid_scaffold(
     envelope: LevelSet,
     bone: LevelSet,
@@ -217,8 +212,9 @@ def solid_scaffold(
     sh = shadow(bone, d, envelope)
     if min_fragment_mm3 is None:
         min_fragment_mm3 = np.pi / 6.0
-    solid = reach(envelope, sh, min_fragment_mm3)
-    solid, _ = keep_large_components(solid, min_fragment_mm3)
+    solid, _ = drop_small_components(
+        reach(envelope, sh, min_fragment_mm3), min_fragment_mm3, inplace=True
+    )
     return solid, sh
 
 
