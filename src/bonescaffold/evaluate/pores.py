@@ -316,29 +316,26 @@ def _squared_edt(mask):  # pragma: no cover - jitted
     v = np.empty(m, dtype=np.int64)
     z = np.empty(m + 1, dtype=np.float64)
     buf = np.empty(m, dtype=np.float64)
-    # pass 2, along j
-    for i in range(nx):
-        for k in range(nz):
-            if jhi[i, k] < 0:
-                continue
-            a, b = jlo[i, k] - 1, jhi[i, k] + 2
-            for j in range(a, b):
-                line[j] = g[i, j, k]
-            _envelope_1d(line, a, b, res, v, z, buf)
-            for j in range(a + 1, b - 1):
-                g[i, j, k] = res[j]
-    # pass 3, along i
-    for j in range(ny):
-        for k in range(nz):
-            if ihi[j, k] < 0:
-                continue
-            a, b = ilo[j, k] - 1, ihi[j, k] + 2
-            for i in range(a, b):
-                line[i] = g[i, j, k]
-            _envelope_1d(line, a, b, res, v, z, buf)
-            for i in range(a + 1, b - 1):
-                g[i, j, k] = res[i]
+    _line_pass(g, jlo, jhi, line, res, v, z, buf)  # pass 2, along j
+    _line_pass(g.transpose(1, 0, 2), ilo, ihi, line, res, v, z, buf)  # pass 3, along i
     return g
+
+
+@njit(cache=True)
+def _line_pass(g, lo, hi, line, res, v, z, buf):  # pragma: no cover - jitted
+    """One exact EDT pass along axis 1 of ``g`` (a view), in place, on the lines (p, ·, k)
+    whose samples lo[p, k]..hi[p, k] are inside (hi < 0: none)."""
+    n0, _, n2 = g.shape
+    for p in range(n0):
+        for k in range(n2):
+            if hi[p, k] < 0:
+                continue
+            a, b = lo[p, k] - 1, hi[p, k] + 2
+            for q in range(a, b):
+                line[q] = g[p, q, k]
+            _envelope_1d(line, a, b, res, v, z, buf)
+            for q in range(a + 1, b - 1):
+                g[p, q, k] = res[q]
 
 
 @njit(cache=True)
