@@ -42,6 +42,7 @@ from numba import njit, prange
 
 from ..errors import InputError, ParameterError, ResourceError
 from ..mesh.core import Mesh
+from .closest_point import band_distance
 from .levelset import DEFAULT_BAND_VOXELS, LevelSet, check_grid_memory, index_box
 from .levelset import validate_voxel as _validate_voxel
 
@@ -749,9 +750,10 @@ def unsigned_distance(
         raise ParameterError(f"shape must be three positive sizes, got {shape}", path)
     _check_memory(shape, path)
     offset = np.asarray(offset, dtype=np.int64).reshape(3)
-    return _distance_and_sign(
-        mesh.vertices, mesh.faces, offset, shape, voxel, band, with_sign=False
-    )
+    # the closest-point transform visits each band sample ~2 times, where rasterising every
+    # triangle's band (``_distance_and_sign(..., with_sign=False)``, the same values) visits
+    # it ~80 times
+    return band_distance(mesh.vertices, mesh.faces, offset, shape, voxel, band)
 
 
 def _validate_box(box, path) -> tuple[np.ndarray, tuple[int, int, int]]:
