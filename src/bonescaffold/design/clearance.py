@@ -29,11 +29,6 @@ def apply_clearance(
         raise ParameterError(f"clearance must be within ±2 mm, got {clearance_mm!r}")
     if c == 0:
         return solid if box is None else resize(solid, *box)
-    # one rebuild wide enough that the shifted field is still exact within solid.band
-    exact = rebuild(solid, band=solid.band + abs(c), box=box)
-    # (the rebuild grew the box by |c|, room enough for a dilation too). The rebuilt grid is
-    # ours: shift and clamp it in place.
-    v = exact.values
-    np.subtract(v, np.float32(c), out=v)
-    np.clip(v, -np.float32(solid.band), np.float32(solid.band), out=v)
-    return LevelSet(v, exact.offset, exact.voxel, solid.band)
+    # one rebuild wide enough that the shifted field is still exact within solid.band (it
+    # grows the box by |c|, room enough for a dilation too), shifted and clamped in its pass
+    return rebuild(solid, band=solid.band + abs(c), box=box, shift=c, clamp=solid.band)

@@ -595,9 +595,14 @@ def band_distance(
     shape: tuple[int, int, int],
     voxel: float,
     band: float,
+    *,
+    squared: bool = False,
 ) -> np.ndarray:
     """Exact distance (mm) from every sample of the box (offset, shape) to the nearest
     triangle, as float32 (nx, ny, nz); ``band`` (mm) where it is ``band`` or more.
+
+    ``squared``: return the squared distance in voxels² instead (flat, C order; ``(band /
+    voxel)²`` where it is at least that), for a caller that converts it in its own pass.
 
     ``vertices`` in mm (world frame), ``faces`` (m, 3) indices; any mesh (holes, duplicate
     vertices or faces, several components). Sample ``[i, j, k]`` sits at ``(offset + (i, j,
@@ -617,5 +622,7 @@ def band_distance(
         bounds, sptr, sfaces = _face_slabs(V, F, box_lo[0], shape[0], B, n_slabs)
         mesh = _Mesh(V, F, N, M, flat, vptr, vfaces)
         _transform(mesh, bounds, sptr, sfaces, box_lo, np.asarray(shape, np.int64), B, d2)
+    if squared:
+        return d2
     _to_mm(d2, float(voxel), np.float32(band))
     return d2.reshape(shape)

@@ -8,6 +8,8 @@ mask, a TPMS expression) into a true signed distance within the band, and it wid
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 from scipy import ndimage
@@ -22,30 +24,36 @@ def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int
 
 
 @njit(cache=True, parallel=True)
-def _negate_inside(dist, src, off):  # pragma: no cover - jitted
-    """dist → −dist where ``src`` (whose sample [0, 0, 0] is dist's ``off``) is negative;
-    outside src's box it is background (outside), so nothing changes there."""
+def _signed_offset(d2, shape, h, band, src, off, shift, clamp):  # pragma: no cover - jitted
+    """Squared distances in voxels² (flat, box ``shape``) → mm, clamped to ``band``, negated
+    where ``src`` (whose sample [0, 0, 0] is the box's ``off``) is negative (outside src's
+    box: background, outside), minus ``shift`` and clipped to ±``clamp``; in place, float32
+    arithmetic after the square root."""
+    mx, my, mz = shape[0], shape[1], shape[2]
     nx, ny, nz = src.shape
     ox, oy, oz = off[0], off[1], off[2]
-    mx, my, mz = dist.shape
-    for i in prange(nx):
-        x = i + ox
-        if x < 0 or x >= mx:
-            continue
-        for j in range(ny):
-            y = j + oy
-            if y < 0 or y >= my:
-                continue
-            for k in range(nz):
-                z = k + oz
-                if 0 <= z < mz and src[i, j, k] < 0:
-                    dist[x, y, z] = -dist[x, y, z]
+    for x in prange(mx):
+        i = x - ox
+        for y in range(my):
+            j = y - oy
+            row = (x * my + y) * mz
+            inside_row = 0 <= i < nx and 0 <= j < ny
+            for z in range(mz):
+                d = min(np.float32(math.sqrt(d2[row + z]) * h), band)
+                k = z - oz
+                if inside_row and 0 <= k < nz and src[i, j, k] < 0:
+                    d = -d
+                d = d - shift
+                d2[row + z] = min(max(d, -clamp), clamp)
 
 
 def rebuild(
     ls: LevelSet,
     band: float | None = None,
     box: tuple[np.ndarray, tuple[int, int, int]] | None = None,
+    *,
+    shift: float = 0.0,
+    clamp: float | None = None,
 ) -> LevelSet:
     """Exact signed distance (mm, negative inside) to the zero level of ``ls`` within ``band``.
 
@@ -55,21 +63,27 @@ def rebuild(
     band : new half-width in mm (default: keep ``ls.band``). The box grows by the extra band.
     box : (offset, shape) to compute on instead (the whole surface of ``ls`` is still used,
         so the values equal those of the full rebuild there: used to patch a region).
+    shift, clamp : mm; return the distance minus ``shift``, clipped to ±``clamp`` (default
+        the band), in the same pass: the surface offset by ``-shift`` (the clearance), with
+        band ``clamp``.
     """
-    from .mesh_to_volume import unsigned_distance
+    from .closest_point import band_distance
     from .volume_to_mesh import levelset_to_mesh
 
     new_band = ls.band if band is None else float(band)
     if not new_band > 0:
         raise ParameterError(f"band must be positive, got {band}")
+    out_band = new_band if clamp is None else float(clamp)
     offset, shape = _grown_box(ls, new_band - ls.band) if box is None else box
     check_grid_memory(shape)
     if ls.is_empty:
-        return LevelSet.empty(offset, shape, ls.voxel, new_band)
+        return LevelSet.empty(offset, shape, ls.voxel, out_band)
     mesh = levelset_to_mesh(ls)
-    dist = unsigned_distance(mesh, offset, shape, ls.voxel, new_band)
-    _negate_inside(dist, ls.values, np.asarray(ls.offset) - np.asarray(offset))
-    return LevelSet(dist, np.asarray(offset).copy(), ls.voxel, new_band)
+    d2 = band_distance(mesh.vertices, mesh.faces, offset, shape, ls.voxel, new_band, squared=True)
+    off = np.asarray(ls.offset) - np.asarray(offset)
+    _signed_offset(d2, np.asarray(shape, np.int64), float(ls.voxel), np.float32(new_band),
+                   ls.values, off, np.float32(shift), np.float32(out_band))  # fmt: skip
+    return LevelSet(d2.reshape(shape), np.asarray(offset).copy(), ls.voxel, out_band)
 
 
 def redistance(ls: LevelSet) -> LevelSet:
