@@ -450,13 +450,15 @@ def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
         b0, b1, b2 = _cross(e0, e1, e2, t[0, 0], t[0, 1], t[0, 2])
         b0, b1, b2 = _unit(b0, b1, b2)
         s = b0 * t[1, 0] + b1 * t[1, 1] + b2 * t[1, 2]
-        if abs(s) < 0.05:  # nearly flat: a thin sheet along ±b (which side is not robust)
+        opposite = t[0, 0] * t[1, 0] + t[0, 1] * t[1, 1] + t[0, 2] * t[1, 2] < 0.0
+        if abs(s) < 0.05 and opposite:  # nearly flat: a thin sheet along ±b (side not robust)
             for x in (v, w):
                 for sg in (-B, B):
                     _bbox_add(flo, fhi, V[x, 0] + sg * b0, V[x, 1] + sg * b1, V[x, 2] + sg * b2)
             grow = B * 1.1 * abs(s)
             col = _argmax_abs(t[0, 0], t[0, 1], t[0, 2])
-        else:
+        elif abs(s) >= 0.05:  # (else a knife edge, the faces folded onto each other: the
+            # wedge is nearly a half-cylinder, and the whole cylinder bounds it)
             sg = 1.0 if s > 0 else -1.0
             u0, u1, u2 = sg * b0, sg * b1, sg * b2
             c0, c1, c2 = _cross(e0, e1, e2, t[1, 0], t[1, 1], t[1, 2])
@@ -582,10 +584,11 @@ def _transform(mesh, bounds, sptr, sfaces, box_lo, shape, B, d2):  # pragma: no 
 
 
 @njit(cache=True, parallel=True)
-def _to_mm(d2, h, band):  # pragma: no cover - jitted
-    """Squared voxels → mm clamped to the band, in place."""
+def _to_mm(d2, bb, h, band):  # pragma: no cover - jitted
+    """Squared voxels → mm clamped to the band, in place; samples no region lowered below
+    ``bb`` (the band², as initialised) are the band exactly."""
     for i in prange(d2.shape[0]):
-        d2[i] = min(np.float32(math.sqrt(d2[i]) * h), band)
+        d2[i] = band if d2[i] >= bb else min(np.float32(math.sqrt(d2[i]) * h), band)
 
 
 def band_distance(
@@ -624,5 +627,5 @@ def band_distance(
         _transform(mesh, bounds, sptr, sfaces, box_lo, np.asarray(shape, np.int64), B, d2)
     if squared:
         return d2
-    _to_mm(d2, float(voxel), np.float32(band))
+    _to_mm(d2, np.float32(B * B), float(voxel), np.float32(band))
     return d2.reshape(shape)

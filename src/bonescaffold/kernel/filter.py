@@ -24,8 +24,9 @@ def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int
 
 
 @njit(cache=True, parallel=True)
-def _signed_offset(d2, shape, h, band, src, off, shift, clamp):  # pragma: no cover - jitted
-    """Squared distances in voxels² (flat, box ``shape``) → mm, clamped to ``band``, negated
+def _signed_offset(d2, bb, shape, h, band, src, off, shift, clamp):  # pragma: no cover - jitted
+    """Squared distances in voxels² (flat, box ``shape``; ``bb`` = the band², as band_distance
+    leaves the samples it did not lower) → mm, clamped to ``band``, negated
     where ``src`` (whose sample [0, 0, 0] is the box's ``off``) is negative (outside src's
     box: background, outside), minus ``shift`` and clipped to ±``clamp``; in place, float32
     arithmetic after the square root."""
@@ -39,7 +40,8 @@ def _signed_offset(d2, shape, h, band, src, off, shift, clamp):  # pragma: no co
             row = (x * my + y) * mz
             inside_row = 0 <= i < nx and 0 <= j < ny
             for z in range(mz):
-                d = min(np.float32(math.sqrt(d2[row + z]) * h), band)
+                q = d2[row + z]
+                d = band if q >= bb else min(np.float32(math.sqrt(q) * h), band)
                 k = z - oz
                 if inside_row and 0 <= k < nz and src[i, j, k] < 0:
                     d = -d
@@ -81,7 +83,9 @@ def rebuild(
     mesh = levelset_to_mesh(ls)
     d2 = band_distance(mesh.vertices, mesh.faces, offset, shape, ls.voxel, new_band, squared=True)
     off = np.asarray(ls.offset) - np.asarray(offset)
-    _signed_offset(d2, np.asarray(shape, np.int64), float(ls.voxel), np.float32(new_band),
+    b = float(new_band) / float(ls.voxel)
+    bb = np.float32(b * b)  # what band_distance leaves where nothing is within the band
+    _signed_offset(d2, bb, np.asarray(shape, np.int64), float(ls.voxel), np.float32(new_band),
                    ls.values, off, np.float32(shift), np.float32(out_band))  # fmt: skip
     return LevelSet(d2.reshape(shape), np.asarray(offset).copy(), ls.voxel, out_band)
 

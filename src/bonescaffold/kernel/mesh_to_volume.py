@@ -550,9 +550,10 @@ def _count_weak_far(weak, values, band):  # pragma: no cover - jitted
 
 
 @njit(cache=True, parallel=True)
-def _finish(dist, wx, wy, wz, over_x, over_y, over_z, h, band, with_sign):  # pragma: no cover
-    """Squared distance in voxels → mm, clamped to the band, signed by the vote of three axes;
-    in place in ``dist``.
+def _finish(dist, wx, wy, wz, over_x, over_y, over_z, bb, h, band, with_sign):  # pragma: no cover
+    """Squared distance in voxels → mm, clamped to the band (exactly the band where no
+    triangle lowered it below ``bb``, the band² it was initialised to), signed by the vote of
+    three axes; in place in ``dist``.
 
     A ray whose total winding is not zero passed through a hole (or an unrepairable edge): it
     abstains. The total is the cumulative sum at the box's far end plus the ray's crossings
@@ -587,7 +588,8 @@ def _finish(dist, wx, wy, wz, over_x, over_y, over_z, h, band, with_sign):  # pr
                     total_z += wz[i, j, k]
             vz = total_z == 0
             for k in range(nz):
-                d = min(math.sqrt(dist[i, j, k]) * h, band)
+                q = dist[i, j, k]
+                d = band if q >= bb else min(math.sqrt(q) * h, band)
                 if with_sign:
                     inside_z += wz[i, j, k]
                     gx, gy, gz = wx[i, j, k] != 0, wy[i, j, k] != 0, inside_z != 0
@@ -698,7 +700,9 @@ def _raster(
         _sum_along_x(wx)
     else:
         wx = wy = wz = np.zeros((1, 1, 1), dtype=np.int8)
-    abstained = _finish(dist, wx, wy, wz, *over, float(voxel), np.float32(band), with_sign)
+    abstained = _finish(
+        dist, wx, wy, wz, *over, np.float32(b * b), float(voxel), np.float32(band), with_sign
+    )
     weak_far = 0
     if with_sign and (np.any(lo != 0) or np.any(shp != frm)):  # a strict sub-box
         weak_far = _count_weak_far(wz, dist, np.float32(band))
