@@ -10,10 +10,12 @@ Each edit is made ``--reps`` times with a slightly different value (a cached res
 otherwise answer the second time), each time from the original recipe, and the median is
 printed: single timings on a virtual machine swing by ±30 % with the cost of page faults.
 ``--one-body`` runs the single-approach recipe (the geometry issue's demo) instead of the
-two-body one.
+two-body one. Before the edits the workflow is warmed up for a session
+(:meth:`Workflow.warm_up`: the memory the result cache may grow by is mapped once, so edits do
+not pay for first-touch page faults); ``--no-warm-up`` skips that, for comparison.
 
     .venv/bin/python benchmarks/bench_workflow.py [--voxels 0.4 0.3 0.2] [--no-porous]
-        [--reps 3] [--one-body]
+        [--reps 3] [--one-body] [--no-warm-up]
 """
 
 from __future__ import annotations
@@ -78,7 +80,9 @@ def _timed(wf, targets) -> float:
     return time.perf_counter() - t0
 
 
-def one(voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True) -> dict:
+def one(
+    voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True, warm_up: bool = True
+) -> dict:
     import statistics
 
     from bonescaffold.workflow.demo import phantom_recipe
@@ -101,6 +105,7 @@ def one(voxel: float, porous: bool, reps: int = 3, two_bodies: bool = True) -> d
         "cavity_fill_s": timings.get("sections", 0.0) + timings.get("envelope", 0.0),
         "stages": timings,
         "edits": {},
+        "warm_up_s": wf.warm_up() if warm_up else 0.0,
     }
     runs: dict[str, list] = {}
     for rep in range(reps):
@@ -126,17 +131,19 @@ def main() -> None:
     ap.add_argument("--no-porous", action="store_true")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--one-body", action="store_true")
+    ap.add_argument("--no-warm-up", action="store_true")
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one is not None:
-        print(json.dumps(one(args.one, not args.no_porous, args.reps, not args.one_body)))
+        res = one(args.one, not args.no_porous, args.reps, not args.one_body, not args.no_warm_up)
+        print(json.dumps(res))
         return
     results = {}
     for h in args.voxels:
         cmd = [sys.executable, __file__, "--one", str(h), "--reps", str(args.reps)]
-        cmd += (["--no-porous"] if args.no_porous else []) + (
-            ["--one-body"] if args.one_body else []
-        )
+        cmd += ["--no-porous"] if args.no_porous else []
+        cmd += ["--one-body"] if args.one_body else []
+        cmd += ["--no-warm-up"] if args.no_warm_up else []
         p = subprocess.run(cmd, capture_output=True, text=True, check=True)
         results[h] = json.loads(p.stdout.strip().splitlines()[-1])
     hs = args.voxels
@@ -152,6 +159,11 @@ def main() -> None:
         ("cold_s", "**whole recipe**"),
     ):
         print(f"| {label} | " + " | ".join(f"{results[h][key]:.2f}" for h in hs) + " |")
+    print(
+        "| memory warm-up before the edits (s) | "
+        + " | ".join(f"{results[h]['warm_up_s']:.2f}" for h in hs)
+        + " |"
+    )
     for key, label in (
         ("peak_rss_cold_mb", "peak RSS MB, cold run"),
         ("peak_rss_mb", "peak RSS MB, after the edits (all results cached)"),

@@ -31,3 +31,40 @@ def test_freed_blocks_are_kept_on_glibc_and_the_opt_out_is_honoured(monkeypatch)
         assert runtime._keep_freed_blocks()
     monkeypatch.setenv("BONESCAFFOLD_MALLOC", "system")
     assert not runtime._keep_freed_blocks()
+
+
+_PREFAULT_CHILD = """
+import resource, sys, numpy as np
+from bonescaffold import runtime
+runtime.tune_allocation()
+n = 256 * 2**20
+spent = runtime.prefault(n)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.empty(n // 2, np.uint8); a[::4096] = 1; b = np.empty(n // 4, np.uint8); b[::4096] = 1
+f1 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+print(spent, f1 - f0)
+"""
+
+
+def _prefault_child(env_extra: dict) -> tuple[float, int]:
+    env = {k: v for k, v in os.environ.items() if k != "BONESCAFFOLD_MALLOC"}
+    out = subprocess.run(
+        [sys.executable, "-c", _PREFAULT_CHILD], env={**env, **env_extra},
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    spent, faults = out.stdout.split()
+    return float(spent), int(faults)
+
+
+def test_prefaulted_heap_serves_later_grids_without_page_faults():
+    """After prefault(256 MB), 192 MB of new grids fault in almost no pages (~49k without)."""
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("the heap is only tuned on glibc")
+    spent, faults = _prefault_child({})
+    assert spent > 0
+    assert faults < 2000
+    spent, faults = _prefault_child({"BONESCAFFOLD_MALLOC": "system"})
+    assert spent == 0.0  # the opt-out: nothing is mapped ahead
+    assert faults > 40_000  # (so the check above can fail)

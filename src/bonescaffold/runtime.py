@@ -14,6 +14,13 @@ each page can cost more than the computation (``benchmarks/bench_alloc.py``):
   (``M_MMAP_MAX = 0``) and keep up to 1 GiB of freed memory (``M_TRIM_THRESHOLD``), so an
   edit reuses the pages the previous one touched. The cost: the process holds on to its
   high-water mark. ``BONESCAFFOLD_MALLOC=system`` keeps glibc's defaults.
+* **Pre-faulted heap for an editing session** (:func:`prefault`, called by
+  :meth:`bonescaffold.workflow.run.Workflow.warm_up`). The results an edit keeps (new bodies,
+  shadows, finished solids: ~240 MB for a two-body edit at 0.2 mm) are new memory until the
+  result cache reaches its budget and starts recycling old results. On this machine a first
+  touch costs 2–13 µs a page, 0.1–0.8 s for those 240 MB. Touching that headroom once, up
+  front, in one sequential pass (~0.4–1.3 s per GB) and leaving it free in the heap moves
+  that cost out of the edits.
 
 One setting is about threads: our kernels open a parallel region per slice or per pass,
 hundreds per stage. OpenMP starts a region in a fraction of TBB's time, and the line-march
@@ -37,6 +44,8 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
 #: freed memory the heap keeps for reuse instead of returning it to the kernel
 KEEP_FREED_BYTES = 2**30
+#: what was applied to this process's allocator (process state: mallopt is per process)
+_HEAP = {"keeps_freed": False, "trim": KEEP_FREED_BYTES}
 
 
 def prefer_openmp() -> None:
@@ -74,4 +83,33 @@ def _keep_freed_blocks() -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     ok = mallopt(_M_MMAP_MAX, 0) == 1
-    return bool(ok and mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES) == 1)
+    ok = bool(ok and mallopt(_M_TRIM_THRESHOLD, max(KEEP_FREED_BYTES, _HEAP["trim"])) == 1)
+    _HEAP["keeps_freed"] = ok
+    _HEAP["mallopt"] = mallopt if ok else None
+    return ok
+
+
+def prefault(nbytes: int) -> float:
+    """Map ``nbytes`` of heap now and leave them free for the grids to come; returns the
+    seconds it took (0.0, doing nothing, where the heap does not keep freed blocks: another
+    allocator, ``BONESCAFFOLD_MALLOC=system``, or :func:`tune_allocation` not applied).
+
+    The block is allocated from the heap, one byte of every page written, and freed: the heap
+    keeps it (its trim threshold is raised above ``nbytes``), so later allocations up to that
+    size land on pages already mapped instead of faulting them in one by one.
+    """
+    import mmap
+    import time
+
+    n = int(nbytes)
+    if n <= 0 or not _HEAP["keeps_freed"]:
+        return 0.0
+    t0 = time.perf_counter()
+    trim = max(KEEP_FREED_BYTES, n + 2**28)
+    if trim > _HEAP["trim"]:
+        _HEAP["trim"] = trim
+        _HEAP["mallopt"](_M_TRIM_THRESHOLD, min(trim, 2**31 - 1))
+    block = np.empty(n, dtype=np.uint8)
+    block[:: mmap.PAGESIZE] = 0
+    del block
+    return time.perf_counter() - t0

@@ -23,8 +23,12 @@ from ..atomic import atomic_open
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
 CACHE_VERSION = 3
-#: share of the machine's RAM the in-memory results may hold before old ones are dropped
+#: share of the machine's RAM the in-memory results may hold before old ones are dropped,
 MEMORY_SHARE = 0.4
+#: and at most this much: beyond the current recipe's results that is ~4 two-body edits at
+#: 0.2 mm to go back to, and a budget that is reached soon makes the results an edit drops
+#: the memory the next edit reuses, pages already mapped (see runtime.prefault)
+SESSION_CACHE_BYTES = 2 * 2**30
 
 
 def result_nbytes(obj: Any, _seen: set[int] | None = None) -> int:
@@ -61,7 +65,11 @@ class ResultCache(OrderedDict):
 
             env = os.environ.get("BONESCAFFOLD_CACHE_MB")
             total = psutil.virtual_memory().total
-            budget_bytes = int(float(env) * 2**20) if env else int(MEMORY_SHARE * total)
+            budget_bytes = (
+                int(float(env) * 2**20)
+                if env
+                else int(min(MEMORY_SHARE * total, SESSION_CACHE_BYTES))
+            )
         self.budget = budget_bytes
         self.sizes: dict[str, int] = {}
 

@@ -81,6 +81,21 @@ class Workflow:
     def get(self, stage: str):
         return self.graph.get(stage)
 
+    def warm_up(self, max_bytes: int | None = None) -> float:
+        """Prepare this process for a session of edits; returns the seconds it took.
+
+        Maps the memory the result cache may still grow by (its budget minus what it holds,
+        at most ``max_bytes``, default 1.5 GiB) once, now, so that the edits to come do not
+        pay for first-touch page faults (see :func:`bonescaffold.runtime.prefault`). Call it
+        after the first run, when the surgeon starts editing; a one-shot run has no use for
+        it.
+        """
+        from ..runtime import prefault
+
+        cap = int(1.5 * 2**30) if max_bytes is None else int(max_bytes)
+        mem = self.graph.memory
+        return prefault(min(max(mem.budget - mem.nbytes, 0), cap))
+
     def solid(self):
         return self.get("solids")
 
