@@ -102,7 +102,9 @@ def one(
     res = {
         "cold_s": t_solid + t_rest,
         "solid_cold_s": t_solid,
-        "cavity_fill_s": timings.get("sections", 0.0) + timings.get("envelope", 0.0),
+        "cavity_fill_s": sum(
+            timings.get(s, 0.0) for s in ("sections", "guide_sections", "envelope")
+        ),
         "stages": timings,
         "edits": {},
         "warm_up_s": wf.warm_up() if warm_up else 0.0,
@@ -154,7 +156,7 @@ def main() -> None:
     for s in stages:
         print(f"| {s} | " + " | ".join(f"{results[h]['stages'].get(s, 0):.2f}" for h in hs) + " |")
     for key, label in (
-        ("cavity_fill_s", "cavity fill (sections + envelope)"),
+        ("cavity_fill_s", "cavity fill (sections, guide sections, envelope)"),
         ("solid_cold_s", "whole solid scaffold incl. meshes, from the input"),
         ("cold_s", "**whole recipe**"),
     ):

@@ -64,7 +64,7 @@ def test_guide_curve_edit_reruns_fill_and_after(warm):
     curve = [(x + 0.5, y, z) for x, y, z in warm.recipe.guided.curves[0]]
     guided = warm.recipe.guided.model_copy(update={"curves": (tuple(curve),)})
     ran = _rerun(warm, guided=guided)
-    assert ran == {"envelope", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
+    assert ran == {"guide_sections", "envelope", "bodies"} | _all_flanges(warm) | GEOMETRY_TAIL
     assert "bone" not in ran and "shadow_a" not in ran and "sections" not in ran
 
 
@@ -109,7 +109,7 @@ def test_flange_edit_patches_to_exactly_the_cold_result(edit):
 def test_convexity_edit_keeps_sections(warm):
     cavity = warm.recipe.cavity.model_copy(update={"convexity": 0.3})
     ran = _rerun(warm, cavity=cavity)
-    assert "sections" not in ran and "envelope" in ran
+    assert "sections" not in ran and "guide_sections" not in ran and "envelope" in ran
 
 
 def test_recipe_round_trip_is_byte_identical(tmp_path, recipe):

@@ -98,12 +98,21 @@ def sections_stage(p: dict, bone: LevelSet):
     return cavity_fill.compute_sections(bone, Cylinder(**p["roi"]), p["n_layers"])
 
 
-def envelope_stage(p: dict, sections, bone: LevelSet) -> LevelSet:
-    """Planes at the guide vertices (few, cheap), the fill and the loft."""
+def guide_sections_stage(p: dict, sections, bone: LevelSet):
+    """The base sections plus one at every guide-curve vertex: independent of the convexity,
+    so a convexity edit does not re-run it."""
     layers, frame, gu, gv = sections
     cyl = Cylinder(**p["roi"])
     guides = cavity_fill.GuidedFillParams(**p["guided"])
-    layers = cavity_fill.add_guide_planes(layers, bone, cyl, frame, gu, gv, guides)
+    return cavity_fill.add_guide_planes(layers, bone, cyl, frame, gu, gv, guides), frame, gu, gv
+
+
+def envelope_stage(p: dict, sections) -> LevelSet:
+    """The fill (hulls pulled toward the bone by the convexity, the guide curves' pull) and
+    the loft."""
+    layers, frame, gu, gv = sections
+    cyl = Cylinder(**p["roi"])
+    guides = cavity_fill.GuidedFillParams(**p["guided"])
     layers = [replace(la, fill=None) for la in layers]  # never touch the cached sections
     cavity_fill.apply_fill(layers, gu, gv, frame, p["convexity"], guides)
     return cavity_fill.loft(layers, frame, gu, gv, cyl, p["voxel"], p["band"])
@@ -325,8 +334,14 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
             sections_stage,
         ),
         Stage(
-            "envelope",
+            "guide_sections",
             ("sections", "bone"),
+            lambda r: {**_geo(r), "guided": r.guided.model_dump(mode="json")},
+            guide_sections_stage,
+        ),
+        Stage(
+            "envelope",
+            ("guide_sections",),
             lambda r: {
                 **_geo(r),
                 "convexity": r.cavity.convexity,
