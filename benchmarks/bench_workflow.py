@@ -90,10 +90,13 @@ def one(
 
     r = phantom_recipe(voxel=voxel, porous=porous, two_bodies=two_bodies)
     rest = ["insertion"] + (["evaluation"] if porous else [])
-    # JIT warm-up on a coarse copy so compile time is not counted as stage time
-    warm = Workflow(phantom_recipe(voxel=0.5, porous=porous, two_bodies=two_bodies))
-    for t in GEOMETRY + rest:
-        warm.get(t)
+    # JIT warm-up on a coarse copy, the edits included (their incremental paths), so compile
+    # and cache-loading time is not counted as stage time
+    wr = phantom_recipe(voxel=0.5, porous=porous, two_bodies=two_bodies)
+    warm = Workflow(wr)
+    _timed(warm, GEOMETRY + rest)
+    for update in _edits(wr).values():
+        _timed(warm.edit(wr.model_copy(update=update)), GEOMETRY + rest)
     wf = Workflow(r)
     t_solid = _timed(wf, GEOMETRY)
     t_rest = _timed(wf, rest)
@@ -150,7 +153,7 @@ def main() -> None:
         results[h] = json.loads(p.stdout.strip().splitlines()[-1])
     hs = args.voxels
     stages = list(results[hs[0]]["stages"])
-    print("Cold run, seconds per stage (JIT warmed up on a 0.5 mm copy first)\n")
+    print("Cold run, seconds per stage (JIT warmed up on a 0.5 mm copy and its edits first)\n")
     print("| stage | " + " | ".join(f"{h} mm" for h in hs) + " |")
     print("|---|" + "---|" * len(hs))
     for s in stages:

@@ -78,3 +78,30 @@ def test_coming_back_to_a_recipe_makes_its_incremental_results_the_ones_patched(
     g3 = g.with_recipe({"g": 0.0, "v": 3})
     assert g3.get("out") == 3
     assert seen == [None, 1, 1]  # patched from v=1, the recipe on screen, not v=2
+
+
+def test_a_budget_never_drops_the_incremental_results_under_a_result_it_keeps():
+    """Coming back to a recipe after other edits filled the budget: its output is served from
+    the cache only while the incremental results under it are there too, so the next edit
+    still patches the recipe on screen (the budget drops oldest first; serving a result
+    touches its upstream results after it)."""
+    seen: list = []
+
+    def patched(p, g, prev=None):
+        seen.append(None if prev is None else prev["v"])
+        return {"v": p["v"], "g": g}
+
+    stages = {
+        "grid": Stage(
+            "grid", (), lambda r: {"n": MB // 8, "v": r["g"]}, lambda p: np.full(p["n"], p["v"])
+        ),
+        "inc": Stage("inc", ("grid",), lambda r: {"v": r["v"]}, patched, incremental=True),
+        "out": Stage("out", ("inc",), lambda r: {}, lambda p, x: {"v": x["v"], "a": x["g"] + 1}),
+    }
+    g = Graph(stages, {"g": 0.0, "v": 1}, memory=ResultCache(budget_bytes=int(4.5 * MB)))
+    g.get("out")
+    for v in range(2, 5):  # each edit adds ~1 MB (inc) + 1 MB (out) + 1 MB (grid)
+        g.with_recipe({"g": float(v), "v": v}).get("out")
+        g.get("out")  # back to the first recipe, as a surgeon comparing options
+    g.with_recipe({"g": 0.0, "v": 9}).get("out")
+    assert seen[-1] == 1  # patched from the recipe on screen

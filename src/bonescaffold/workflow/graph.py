@@ -178,6 +178,7 @@ class Graph:
         if self.on_done:
             self.on_done(name, dt)
         self.memory.put(k, result, set(self._keys.values()))
+        self._touch_upstream(st)
         if disk is not None:
             with atomic_open(disk) as fh:
                 pickle.dump(result, fh, protocol=pickle.HIGHEST_PROTOCOL)
@@ -188,6 +189,15 @@ class Graph:
         next edit patches (what the user last saw), as if they had just run."""
         if st.incremental:
             self.last[st.name] = result
+        self._touch_upstream(st, mark_last=True)
+        return result
+
+    def _touch_upstream(self, st: Stage, *, mark_last: bool = False) -> None:
+        """Touch the cached results ``st`` is built from, after it, so they are never older
+        in the cache than a result built from them: the budget, which drops the oldest
+        results first, then drops a result before the incremental results under it, and
+        coming back to a recipe never finds its output cached but the results its next edit
+        patches gone. ``mark_last``: also make those incremental results the last seen."""
         todo, seen = list(st.deps), set()
         while todo:
             name = todo.pop()
@@ -195,12 +205,12 @@ class Graph:
                 continue
             seen.add(name)
             dep = self.stages[name]
-            if dep.incremental:
-                cached = self.memory.get(self.key(name))
-                if cached is not None:
+            key = self.key(name)
+            if key in self.memory:
+                cached = self.memory.touch(key)
+                if mark_last and dep.incremental:
                     self.last[name] = cached
             todo.extend(dep.deps)
-        return result
 
     def with_recipe(self, recipe: Any) -> Graph:
         """The same graph and caches for an edited recipe (only changed stages will re-run)."""
