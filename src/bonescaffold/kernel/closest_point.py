@@ -134,19 +134,27 @@ def _vertex_faces(F, nv):  # pragma: no cover - jitted
 
 
 @njit(cache=True)
-def _face_slabs(V, F, lo0, n0, reach, n_slabs):  # pragma: no cover - jitted
+def _face_slabs(V, F, box_lo, shape, reach, n_slabs):  # pragma: no cover - jitted
     """Cut box axis 0 into ``n_slabs`` slabs of about equal face counts and bin every face
-    into the slabs its features can write to (its x range grown by ``reach``): (slab
-    bounds, CSR ptr, faces)."""
+    into the slabs its features can write to (its x range grown by ``reach``; faces whose
+    box grown by ``reach`` misses the box are left out): (slab bounds, CSR ptr, faces)."""
     nf = F.shape[0]
+    n0 = shape[0]
     first = np.empty(nf, np.int64)
     last = np.empty(nf, np.int64)
     hist = np.zeros(n0 + 1, np.int64)
     for f in range(nf):
+        miss = False
+        for d in range(1, 3):
+            c_lo = min(V[F[f, 0], d], V[F[f, 1], d], V[F[f, 2], d]) - reach - 1.0
+            c_hi = max(V[F[f, 0], d], V[F[f, 1], d], V[F[f, 2], d]) + reach + 1.0
+            miss = miss or c_hi < box_lo[d] or c_lo > box_lo[d] + shape[d] - 1
         x_lo = min(V[F[f, 0], 0], V[F[f, 1], 0], V[F[f, 2], 0])
         x_hi = max(V[F[f, 0], 0], V[F[f, 1], 0], V[F[f, 2], 0])
-        a = max(math.floor(x_lo - reach) - 1 - lo0, 0)
-        b = min(math.ceil(x_hi + reach) + 1 - lo0, n0 - 1)
+        a = max(math.floor(x_lo - reach) - 1 - box_lo[0], 0)
+        b = min(math.ceil(x_hi + reach) + 1 - box_lo[0], n0 - 1)
+        if miss:
+            a, b = 1, 0
         first[f], last[f] = a, b
         if a <= b:
             hist[(a + b) // 2 + 1] += 1
@@ -402,6 +410,13 @@ def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
     v, w = F[f, k], F[f, (k + 1) % 3]
     if v == w:
         return
+    # the first face holding the edge handles it (v's faces are sorted: stop at f)
+    first = vptr[v]
+    while first < vptr[v + 1] and vfaces[first] < f:
+        g = vfaces[first]
+        if F[g, 0] == w or F[g, 1] == w or F[g, 2] == w:
+            return
+        first += 1
     d0, d1, d2_ = V[w, 0] - V[v, 0], V[w, 1] - V[v, 1], V[w, 2] - V[v, 2]
     ll = d0 * d0 + d1 * d1 + d2_ * d2_
     if ll == 0.0:
@@ -414,8 +429,8 @@ def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
     nc = 2
     nt = 0
     t = buf.sc[:2]
-    # the faces holding the edge: the first of them handles it; each non-flat one cuts
-    for i in range(vptr[v], vptr[v + 1]):
+    # every non-flat face holding the edge cuts
+    for i in range(first, vptr[v + 1]):
         g = vfaces[i]
         kk = -1
         if F[g, 0] == w:
@@ -424,11 +439,7 @@ def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
             kk = 1
         elif F[g, 2] == w:
             kk = 2
-        if kk < 0:
-            continue
-        if g < f:
-            return  # an earlier face holds it
-        if flat[g]:
+        if kk < 0 or flat[g]:
             continue
         # the edge of g from v to w or back: it starts at w (kk) or ends there (kk - 1)
         ke = kk if F[g, (kk + 1) % 3] == v else (kk + 2) % 3
@@ -622,7 +633,7 @@ def band_distance(
         N, M, flat = _face_frames(V, F)
         vptr, vfaces = _vertex_faces(F, len(V))
         n_slabs = max(1, min(shape[0], _SLABS_PER_THREAD * numba.get_num_threads()))
-        bounds, sptr, sfaces = _face_slabs(V, F, box_lo[0], shape[0], B, n_slabs)
+        bounds, sptr, sfaces = _face_slabs(V, F, box_lo, np.asarray(shape, np.int64), B, n_slabs)
         mesh = _Mesh(V, F, N, M, flat, vptr, vfaces)
         _transform(mesh, bounds, sptr, sfaces, box_lo, np.asarray(shape, np.int64), B, d2)
     if squared:
