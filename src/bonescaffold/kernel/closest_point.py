@@ -40,6 +40,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from .decimate import _ring
+
 #: voxels: every half-space of a region is moved out by this much (regions may only grow)
 _SLACK = 1e-7
 #: a triangle is "flat" (no face region, no say in its edges' wedges) below this sin² of its
@@ -515,35 +517,25 @@ def _vertex_region(f, c, mesh, B, out, buf):  # pragma: no cover - jitted
     for cc in range(c):
         if F[f, cc] == v:
             return
-    ids = ilo  # (as scratch: ilo is set only after the cone's box)
     nbar = buf.sc[2]
     nbar[:] = 0.0
-    nn = 0
     for i in range(vptr[v], vptr[v + 1]):
-        g = vfaces[i]
-        if not flat[g]:
+        if not flat[vfaces[i]]:
             for d in range(3):
-                nbar[d] += N[g, d]
-        for cc in range(3):
-            w = F[g, cc]
-            if w == v or nn >= _MAX_CUTS:
-                continue
-            dup = False
-            for r in range(nn):
-                if ids[r] == w:
-                    dup = True
-                    break
-            if dup:
-                continue
-            x0, x1, x2 = V[w, 0] - V[v, 0], V[w, 1] - V[v, 1], V[w, 2] - V[v, 2]
-            if x0 == 0.0 and x1 == 0.0 and x2 == 0.0:
-                continue
-            G[nn, 0], G[nn, 1], G[nn, 2] = _unit(x0, x1, x2)
-            for d in range(3):
-                P[nn, d] = V[v, d]
-            lim[nn] = _SLACK
-            ids[nn] = w
-            nn += 1
+                nbar[d] += N[vfaces[i], d]
+    # (ilo as scratch for the neighbours' ids: it is set only after the cone's box)
+    n_ids = _ring(v, vfaces[vptr[v] : vptr[v + 1]], vptr[v + 1] - vptr[v], F, ilo)
+    nn = 0
+    for r in range(n_ids):
+        w = ilo[r]
+        x0, x1, x2 = V[w, 0] - V[v, 0], V[w, 1] - V[v, 1], V[w, 2] - V[v, 2]
+        if x0 == 0.0 and x1 == 0.0 and x2 == 0.0:
+            continue
+        G[nn, 0], G[nn, 1], G[nn, 2] = _unit(x0, x1, x2)
+        for d in range(3):
+            P[nn, d] = V[v, d]
+        lim[nn] = _SLACK
+        nn += 1
     # the ball of the band around v bounds the cone; the rows and columns the cone's own
     # cuts leave are found by the scan, and a cap g·(p − v) <= B (any unit g) keeps the
     # cone out of the ball's box corners

@@ -242,7 +242,8 @@ def _alive_faces(x, pool, vstart, vcount, falive, F, out):
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def _ring(x, faces, nfaces, F, out):
-    """Distinct vertices other than x of the given faces, in first-seen order."""
+    """Distinct vertices other than x of the given faces, in first-seen order (at most as
+    many as ``out`` holds)."""
     n = 0
     for t in range(nfaces):
         f = faces[t]
@@ -255,7 +256,7 @@ def _ring(x, faces, nfaces, F, out):
                 if out[s] == w:
                     seen = True
                     break
-            if not seen:
+            if not seen and n < out.shape[0]:
                 out[n] = w
                 n += 1
     return n
