@@ -16,16 +16,21 @@ that the closest point's optimality implies:
   neighbour ``w`` — the polar cone of the edges at ``v``, empty at a saddle.
 
 A sample takes the least value over the features whose region holds it. The regions are
-necessary conditions, so the true closest feature is always among them, and every region is
-widened by a tiny slack on each half-space (widening only adds candidates, each evaluated
-exactly). The work is the band's volume times how much the regions overlap, instead of the
-band's volume times the ~80 triangles within a band of every sample that plain rasterisation
-tests (:mod:`bonescaffold.kernel.mesh_to_volume`): the same result, several times faster.
+necessary conditions, so the true closest feature is always among them. Every region is
+widened by a slack of 1e-7 voxel on each half-space, against rounding: edges and vertices only
+gain candidates whose distance is exact, and a face's plane distance at a sample that close to
+its prism is within ~1e-7 voxel of the distance to the face.
 
-Conventions: the arithmetic is in lattice index units of a frame (vertices as ``x / voxel −
-offset``), and a sample's value depends only on the features near it and on differences
-``p − v`` that are exact in float64, never on the box it is computed in: a sub-box gets the
-values the whole box has there (the finishing step patches regions this way). Distances are
+The work is the band's volume times how much the regions overlap, instead of the band's
+volume times the ~80 triangles within a band of every sample that plain rasterisation tests
+(:mod:`bonescaffold.kernel.mesh_to_volume`). On marching-cubes meshes the values are the
+rasteriser's bit for bit, at 1.5x its speed at 0.2 mm (``benchmarks/bench_closest_point.py``):
+what is left is the set-up of ~3 regions per triangle, not the samples.
+
+Conventions: the arithmetic is in the world lattice's index units (vertices as ``x / voxel``,
+samples at their integer lattice indices), so a sample's value depends only on the sample and
+the features near it, never on the box it is computed in: a sub-box gets the values the whole
+box has there (the finishing step patches regions this way). Distances are
 squared voxels until :func:`band_distance` turns them into mm. Threads own disjoint slabs of
 axis 0 (each face is binned into every slab its features reach and clipped to it), and the
 minimum does not depend on the order of the features, so neither does the result.
@@ -221,7 +226,7 @@ def _other_axes(col):  # pragma: no cover - jitted
 
 @njit(cache=True, inline="always")
 def _scan(out, lo, hi, col, nc, kind, buf):  # pragma: no cover - jitted
-    """Lower ``d2`` (flat, squared voxels) at the samples of the frame-index box [lo, hi]
+    """Lower ``d2`` (flat, squared voxels) at the samples of the lattice-index box [lo, hi]
     (inclusive) that satisfy the ``nc`` cuts ``G[r]·(p − P[r]) <= lim[r]`` of ``buf``, column
     by column along axis ``col``. ``out`` = (d2, its strides, the lattice index of its first
     sample, the slab's first and last index).
