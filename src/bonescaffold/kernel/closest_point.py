@@ -204,18 +204,6 @@ def _face_slabs(V, F, box_lo, shape, reach, n_slabs):  # pragma: no cover - jitt
 # scan conversion of one region
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def _clip(t0, t1, f, m, lim):  # pragma: no cover - jitted
-    """Intersect [t0, t1] with {t : f + m t <= lim}."""
-    if m > 0.0:
-        t1 = min(t1, (lim - f) / m)
-    elif m < 0.0:
-        t0 = max(t0, (lim - f) / m)
-    elif f > lim:
-        t1 = t0 - 1.0
-    return t0, t1
-
-
-@njit(cache=True, inline="always")
 def _other_axes(col):  # pragma: no cover - jitted
     if col == 0:
         return 1, 2

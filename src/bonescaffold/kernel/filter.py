@@ -25,11 +25,11 @@ def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int
 
 @njit(cache=True, parallel=True)
 def _signed_offset(d2, bb, shape, h, band, src, off, shift, clamp):  # pragma: no cover - jitted
-    """Squared distances in voxels² (flat, box ``shape``; ``bb`` = the band², as band_distance
-    leaves the samples it did not lower) → mm, clamped to ``band``, negated
-    where ``src`` (whose sample [0, 0, 0] is the box's ``off``) is negative (outside src's
-    box: background, outside), minus ``shift`` and clipped to ±``clamp``; in place, float32
-    arithmetic after the square root."""
+    """In place: squared distances in voxels² (flat, box ``shape``) → mm, clamped to ``band``
+    (exactly ``band`` where the value is ``bb``, the band² band_distance leaves where nothing
+    is within the band); negated where ``src`` (whose sample [0, 0, 0] is the box's ``off``;
+    outside its box: background, outside) is negative; minus ``shift``; clipped to
+    ±``clamp``. Float32 arithmetic after the square root."""
     mx, my, mz = shape[0], shape[1], shape[2]
     nx, ny, nz = src.shape
     ox, oy, oz = off[0], off[1], off[2]
