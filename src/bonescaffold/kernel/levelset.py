@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import psutil
-from numba import njit
+from numba import njit, prange
 
 from ..errors import ParameterError, ResourceError
 
@@ -28,17 +28,18 @@ DEFAULT_BAND_VOXELS = 3.0
 MAX_GRID_SHARE_OF_RAM = 0.25
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def index_bounds_below(values, level):  # pragma: no cover - jitted
     """(lo, hi) array indices (inclusive) of the samples < ``level``; hi[0] = -1 if none.
 
     One pass over the rows, stopping at the first and last hit of each (np.nonzero would
-    allocate index arrays as large as the inside).
+    allocate index arrays as large as the inside); the x-planes in parallel, each with its
+    own bounds, reduced at the end.
     """
     nx, ny, nz = values.shape
-    lo = np.array([nx, ny, nz], dtype=np.int64)
-    hi = np.array([-1, -1, -1], dtype=np.int64)
-    for i in range(nx):
+    planes = np.empty((nx, 4), dtype=np.int64)  # per i: j_lo, j_hi (-1: none), k_lo, k_hi
+    for i in prange(nx):
+        jl, jh, kl, kh = ny, -1, nz, -1
         for j in range(ny):
             row = values[i, j]
             k0 = -1
@@ -53,12 +54,20 @@ def index_bounds_below(values, level):  # pragma: no cover - jitted
                 if row[k] < level:
                     k1 = k
                     break
-            lo[0] = min(lo[0], i)
-            hi[0] = max(hi[0], i)
-            lo[1] = min(lo[1], j)
-            hi[1] = max(hi[1], j)
-            lo[2] = min(lo[2], k0)
-            hi[2] = max(hi[2], k1)
+            jl, jh = min(jl, j), max(jh, j)
+            kl, kh = min(kl, k0), max(kh, k1)
+        planes[i, 0], planes[i, 1], planes[i, 2], planes[i, 3] = jl, jh, kl, kh
+    lo = np.array([nx, ny, nz], dtype=np.int64)
+    hi = np.array([-1, -1, -1], dtype=np.int64)
+    for i in range(nx):
+        if planes[i, 1] < 0:
+            continue
+        lo[0] = min(lo[0], i)
+        hi[0] = max(hi[0], i)
+        lo[1] = min(lo[1], planes[i, 0])
+        hi[1] = max(hi[1], planes[i, 1])
+        lo[2] = min(lo[2], planes[i, 2])
+        hi[2] = max(hi[2], planes[i, 3])
     return lo, hi
 
 
