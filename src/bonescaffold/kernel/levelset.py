@@ -241,13 +241,31 @@ def overlap_slices(
     return sa, sb  # type: ignore[return-value]
 
 
+@njit(cache=True, parallel=True)
+def _resized(src, off, out, background):  # pragma: no cover - jitted
+    """out[i, j, k] = src[(i, j, k) + off] where that is in src, else background; every
+    sample written once, the x-planes in parallel (a fill then a copy would write twice,
+    both on one thread)."""
+    nx, ny, nz = out.shape
+    sx, sy, sz = src.shape
+    for i in prange(nx):
+        a = i + off[0]
+        for j in range(ny):
+            b = j + off[1]
+            if 0 <= a < sx and 0 <= b < sy:
+                for k in range(nz):
+                    c = k + off[2]
+                    out[i, j, k] = src[a, b, c] if 0 <= c < sz else background
+            else:
+                for k in range(nz):
+                    out[i, j, k] = background
+
+
 def resize(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
     """The same field on another index box: copied where the boxes overlap, background elsewhere."""
-    offset = np.asarray(offset, dtype=np.int64).reshape(3)
-    if tuple(shape) == ls.shape and np.array_equal(offset, ls.offset):
-        return ls.copy()
-    out = LevelSet.empty(offset, shape, ls.voxel, ls.band)
-    sl = overlap_slices(out, ls)
-    if sl is not None:
-        out.values[sl[0]] = ls.values[sl[1]]
-    return out
+    offset = np.array(offset, dtype=np.int64).reshape(3)  # (a copy: never the caller's)
+    shape = tuple(int(x) for x in shape)
+    check_grid_memory(shape)
+    out = np.empty(shape, dtype=DTYPE)
+    _resized(ls.values, offset - ls.offset, out, DTYPE(ls.band))
+    return LevelSet(out, offset, ls.voxel, ls.band)
