@@ -618,9 +618,10 @@ def band_distance(
         N, M, flat = _face_frames(V, F)
         vptr, vfaces = _vertex_faces(F, len(V))
         n_slabs = max(1, min(shape[0], _SLABS_PER_THREAD * numba.get_num_threads()))
-        bounds, sptr, sfaces = _face_slabs(V, F, box_lo, np.asarray(shape, np.int64), B, n_slabs)
+        shp = np.asarray(shape, np.int64)
+        bounds, sptr, sfaces = _face_slabs(V, F, box_lo, shp, B, n_slabs)
         mesh = _Mesh(V, F, N, M, flat, vptr, vfaces)
-        _transform(mesh, bounds, sptr, sfaces, box_lo, np.asarray(shape, np.int64), B, d2)
+        _transform(mesh, bounds, sptr, sfaces, box_lo, shp, B, d2)
     if squared:
         return d2
     _to_mm(d2, np.float32(B * B), float(voxel), np.float32(band))

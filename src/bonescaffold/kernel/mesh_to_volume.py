@@ -1,6 +1,8 @@
 """Triangle mesh → narrow-band signed distance field on the world lattice.
 
-Both steps run in one multithreaded pass over the triangles:
+Both steps run in one multithreaded pass over the triangles (the unsigned distance alone,
+:func:`unsigned_distance`, is the closest-point transform of :mod:`.closest_point` instead:
+the same values, each band sample visited ~2 times rather than ~80):
 
 1. **Exact unsigned distance in the band.** Each triangle is rasterised into the lattice samples
    of its bounding box grown by the band, z-column by z-column. Per column, the range of
