@@ -50,6 +50,42 @@ def test_plate_layer_thickness_on_a_curved_surface(ball_and_block):
         assert abs(col.sum() * (t[1] - t[0]) - 2.0) <= H
 
 
+@pytest.mark.parametrize("thickness", [0.6, 2.0, 3.3])
+def test_plate_layer_is_exact_near_its_upper_face(ball_and_block, thickness):
+    """The coarse bounds decide only samples farther than a voxel from the upper face: there
+    the sign is right, and within a voxel of it the height is the exact nearest-site distance
+    (a plain nearest-neighbour query of every sample)."""
+    from scipy.spatial import cKDTree
+
+    from bonescaffold.kernel.levelset import LevelSet
+    from bonescaffold.kernel.volume_to_mesh import surface_points
+
+    bone, block = ball_and_block
+    sup = flanges.support_surface(bone, block)
+    # from the ball's flank to where the block sits on it: convex, concave and sharp parts
+    ends = np.array([[1.0, -0.4, 0.6], [0.2, 0.1, 0.97]])
+    seg = (R * ends / np.linalg.norm(ends, axis=1, keepdims=True))[None]
+    tube = fields.capsules(seg, [3.0], H, band=sup.band)
+    pad = int(np.ceil((thickness + sup.band) / H)) + 1
+    box = sup.box(tube.offset - pad, tuple(int(x + 2 * pad) for x in tube.shape))
+    sl = tuple(slice(pad, pad + n) for n in tube.shape)
+    local = LevelSet(box.values[sl], tube.offset, H, box.band)
+    sites = surface_points(box)
+    layer = flanges._plate_layer(local, sites, tube, thickness)
+    cand = np.argwhere((local.values > 0) & (tube.values < local.band))
+    pts = (cand + local.offset) * H
+    d = cKDTree(sites).query(pts)[0]
+    got = layer[tuple(cand.T)]
+    u = local.values[tuple(cand.T)]
+    want = np.maximum(-u, np.minimum(d - thickness, local.band)).astype(np.float32)
+    assert np.array_equal(got < 0, want < 0)
+    near = np.abs(d - thickness) < H
+    assert near.sum() > 100
+    assert np.allclose(got[near], want[near], atol=1e-6)
+    inside = local.values <= 0
+    assert np.array_equal(layer[inside], np.minimum(-local.values[inside], local.band))
+
+
 def test_flange_rejects_a_line_far_from_everything(ball_and_block):
     bone, _ = ball_and_block
     sup = flanges.support_surface(bone)

@@ -20,6 +20,7 @@ distance to its nearest surface point, exactly where the plate needs it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,8 @@ MAX_PLACEMENT_DISTANCE = 25.0
 COARSE_MM = 1.0
 #: length (mm) of the capsules that make up a plate's footprint
 TUBE_STEP_MM = 1.0
+#: the plate's heights are bounded from exact ones on every COARSE_STEP-th sample
+COARSE_STEP = 4
 
 
 class FlangeParams(BaseModel):
@@ -217,54 +220,136 @@ def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> 
     the distance to the nearest of ``sites`` (the support's zero crossings of the lattice edges
     up to t + band around the box, which lie within about a voxel of each other, so at height
     t the error is below h²/(2t)). Only samples inside the footprint ``tube`` (+ band) are
-    measured; elsewhere the layer is +band. Samples farther than a voxel from the upper face
-    get a bound of the right sign instead of the exact height (see the coarse pass).
+    measured; elsewhere the layer is +band.
+
+    Only the samples within a voxel of the upper face place that face (the zero crossings of
+    their lattice edges); they get the exact height. The others only need its sign, from
+    bounds on d got from exact heights on a coarse lattice (every COARSE_STEP-th sample):
+    with the corners ``c_i`` of a sample's coarse cube, their nearest sites ``s_i`` and the
+    sample's trilinear weights ``λ_i``,
+
+        d ≤ min_i |p − s_i|              (d is a distance to the nearest site)
+        d² ≥ Σ λ_i d(c_i)² − Σ λ_i |p − c_i|²
+
+    (``d² − |x|²`` is a minimum of affine functions of x, hence concave). Both are within a
+    few hundredths of a voxel of d on a smooth surface, so hardly more samples are measured
+    exactly than those that need it.
     """
     band = np.float32(sup.band)
-    u = sup.values
-    layer = np.full(u.shape, band, dtype=np.float32)
-    inside = u <= 0
-    layer[inside] = np.minimum(-u[inside], band)
-    cand = np.argwhere((u > 0) & (tube.values < band))
-    if len(cand) == 0 or len(sites) == 0:
+    h = float(sup.voxel)
+    S = COARSE_STEP
+    layer = np.empty(sup.shape, dtype=np.float32)
+    corners = np.zeros(tuple((n - 1) // S + 2 for n in sup.shape), dtype=np.bool_)
+    n_cand = _layer_start(sup.values, tube.values, band, S, layer, corners)
+    if n_cand == 0 or len(sites) == 0:
         return layer
-    h = sup.voxel
     reach = t + float(band)
-    # an unbalanced tree answers the many "nothing within the bound" queries ~3x faster
-    tree = cKDTree(sites, balanced_tree=False, compact_nodes=False)
-
-    def height(ijk: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
-        return tree.query((ijk + sup.offset) * h, distance_upper_bound=bound, workers=-1)
-
-    # Coarse pass on every third sample: d is 1-Lipschitz and each sample lies within h·√3
-    # of its coarse neighbour (at most one sample away along each axis), so
-    # d ≥ d_coarse − |x − x_coarse|; and d is at most the distance to the coarse neighbour's
-    # nearest site. Samples clearly inside the layer or clearly above it are settled from those
-    # bounds. The plate is a sign-exact field; only the samples within a voxel of its upper
-    # face place that face (the zero crossings of their lattice edges), and those get the
-    # exact height from the fine pass.
-    coarse = (cand + 1) // 3  # the nearest multiple of 3, divided by 3
-    dims = coarse.max(axis=0) + 1
-    flat = (coarse[:, 0] * dims[1] + coarse[:, 1]) * dims[2] + coarse[:, 2]
-    keys, inverse = np.unique(flat, return_inverse=True)
-    ck = np.stack(np.unravel_index(keys, tuple(int(x) for x in dims)), axis=1)
-    dc, ic = height(3 * ck, reach + 2.0 * h)
-    dc, ic = dc[inverse], ic[inverse]
-    found = ic < len(sites)
-    upper = np.full(len(cand), np.inf)
-    foot = sites[ic[found]]
-    upper[found] = np.linalg.norm((cand[found] + sup.offset) * h - foot, axis=1)
-    # each sample's own distance to its coarse neighbour (0, h, h·√2 or h·√3)
-    slack = h * np.sqrt(((cand - 3 * coarse) ** 2).sum(axis=1))
-    settled_in = upper <= t - h  # d ≤ upper: inside the layer by more than a voxel
-    on_coarse = slack == 0.0  # the coarse sample itself: its height is already exact
-    near = ~settled_in & ~on_coarse & (dc - slack <= t + h)
-    d = np.where(settled_in, upper, np.inf)
-    d[on_coarse] = dc[on_coarse]
-    d[near] = height(cand[near], reach)[0]
-    idx = tuple(cand.T)
-    layer[idx] = np.maximum(-u[idx], np.minimum(d - t, band).astype(np.float32))
+    # an unbalanced tree with large leaves answers these queries ~3x faster
+    tree = cKDTree(sites, leafsize=32, balanced_tree=False, compact_nodes=False)
+    ck = np.argwhere(corners)
+    bound = reach + S * h * np.sqrt(3.0)  # corners of every sample that can be below reach
+    dc, ic = tree.query((S * ck + sup.offset) * h, distance_upper_bound=bound, workers=-1)
+    d2c = np.full(corners.shape, bound * bound)
+    foot = np.full(corners.shape, -1, dtype=np.int64)
+    hit = ic < len(sites)
+    d2c[tuple(ck[hit].T)] = dc[hit] ** 2
+    foot[tuple(ck[hit].T)] = ic[hit]
+    need = _layer_bounds(
+        sup.values, tube.values, band, S, d2c, foot, sites, sup.offset.astype(np.float64), h,
+        float(t), layer,
+    )  # fmt: skip
+    if len(need):
+        # exact heights; beyond a voxel above the face only the sign matters (band)
+        d = tree.query((need + sup.offset) * h, distance_upper_bound=t + h, workers=-1)[0]
+        _layer_exact(sup.values, need, d, float(t), band, layer)
     return layer
+
+
+@njit(cache=True, parallel=True)
+def _layer_start(u, tube, band, S, layer, corners):  # pragma: no cover - jitted
+    """layer = min(−u, band) inside the support, band elsewhere; marks the coarse corners of
+    every candidate (outside the support, inside the footprint + band); returns their count."""
+    nx, ny, nz = u.shape
+    counts = np.zeros(nx, dtype=np.int64)
+    for i in prange(nx):
+        c = 0
+        for j in range(ny):
+            for k in range(nz):
+                v = u[i, j, k]
+                if v <= 0:
+                    layer[i, j, k] = min(-v, band)
+                    continue
+                layer[i, j, k] = band
+                if tube[i, j, k] < band:
+                    c += 1
+                    ci, cj, ck = i // S, j // S, k // S
+                    # (several threads may set the same corner: they all write True)
+                    for a in range(2):
+                        for b in range(2):
+                            for e in range(2):
+                                corners[ci + a, cj + b, ck + e] = True
+        counts[i] = c
+    return counts.sum()
+
+
+@njit(cache=True, parallel=True)
+def _layer_bounds(u, tube, band, S, d2c, foot, sites, off, h, t, layer):  # pragma: no cover
+    """Settle every candidate whose bounds on d (see :func:`_plate_layer`) decide it: below
+    the face by more than a voxel (value ``max(−u, upper − t)``) or above it by more (band,
+    as set). Returns the others' indices (C order), which need the exact height."""
+    nx, ny, nz = u.shape
+    lo, hi = t - h, t + h
+    flags = np.zeros((nx, ny, nz), dtype=np.bool_)
+    counts = np.zeros(nx, dtype=np.int64)
+    for i in prange(nx):
+        c = 0
+        fi = (i % S) / S
+        for j in range(ny):
+            fj = (j % S) / S
+            for k in range(nz):
+                if u[i, j, k] <= 0 or tube[i, j, k] >= band:
+                    continue
+                fk = (k % S) / S
+                ci, cj, ck = i // S, j // S, k // S
+                x, y, z = (off[0] + i) * h, (off[1] + j) * h, (off[2] + k) * h
+                upper2 = np.inf
+                lower2 = -((S * h) ** 2) * (fi * (1 - fi) + fj * (1 - fj) + fk * (1 - fk))
+                for a in range(2):
+                    wa = fi if a else 1.0 - fi
+                    for b in range(2):
+                        wb = fj if b else 1.0 - fj
+                        for e in range(2):
+                            w = wa * wb * (fk if e else 1.0 - fk)
+                            lower2 += w * d2c[ci + a, cj + b, ck + e]
+                            s = foot[ci + a, cj + b, ck + e]
+                            if s >= 0:
+                                dx, dy, dz = x - sites[s, 0], y - sites[s, 1], z - sites[s, 2]
+                                upper2 = min(upper2, dx * dx + dy * dy + dz * dz)
+                if upper2 <= lo * lo:
+                    layer[i, j, k] = max(-u[i, j, k], min(np.float32(math.sqrt(upper2) - t), band))
+                elif lower2 < hi * hi:
+                    flags[i, j, k] = True
+                    c += 1
+        counts[i] = c
+    starts = np.zeros(nx + 1, dtype=np.int64)
+    for i in range(nx):
+        starts[i + 1] = starts[i] + counts[i]
+    need = np.empty((starts[nx], 3), dtype=np.int64)
+    for i in prange(nx):
+        q = starts[i]
+        for j in range(ny):
+            for k in range(nz):
+                if flags[i, j, k]:
+                    need[q, 0], need[q, 1], need[q, 2] = i, j, k
+                    q += 1
+    return need
+
+
+@njit(cache=True, parallel=True)
+def _layer_exact(u, need, d, t, band, layer):  # pragma: no cover - jitted
+    for q in prange(need.shape[0]):
+        i, j, k = need[q, 0], need[q, 1], need[q, 2]
+        layer[i, j, k] = max(-u[i, j, k], min(np.float32(d[q] - t), band))
 
 
 @njit(cache=True, parallel=True)
