@@ -62,8 +62,9 @@ _FM_TINY = 1e-9
 _MAX_INDEX = 1e7
 #: at most this many half-spaces per region; a region cut by fewer is only larger
 _MAX_CUTS = 24
-#: slabs per thread along axis 0
-_SLABS_PER_THREAD = 2
+#: slabs per thread along axis 0 (one: a face near a slab's end is set up in both slabs, and
+#: the face counts balance the slabs well enough)
+_SLABS_PER_THREAD = 1
 
 
 #: the mesh in index units: vertices, faces, unit normals, outward in-plane edge normals, flat
