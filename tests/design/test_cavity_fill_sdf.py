@@ -8,6 +8,7 @@ from matplotlib.path import Path as MplPath
 
 from bonescaffold.design import cavity_fill as cf
 from bonescaffold.design.frame import Cylinder
+from bonescaffold.kernel.levelset import resize
 
 H = 0.25  # mm: the 2-D grid spacing of these tests
 GRID = np.arange(-60, 61) * H  # ±15 mm
@@ -226,16 +227,21 @@ def _loft_reference(layers, frame, gu, gv, cyl, voxel, band):
     e = np.where(t != 1.0, (1.0 - t) * bil(lo), 0.0)
     e = e + np.where(t != 0.0, t * bil(lo + 1), 0.0)
     out = np.where(bound >= band, band, np.clip(np.maximum(e, bound), -band, band))
-    return out.reshape(shape).astype(np.float32)
+    return out.reshape(shape).astype(np.float32), offset
 
 
 @pytest.mark.parametrize("tilt", [0.0, 0.35])
 def test_loft_blocks_match_the_plain_formula(case, bone, tilt):
-    """Block skipping (and the row cache when the axis is the lattice's z) change nothing."""
+    """Block skipping, the grid cut to the blocks that are not +band throughout, and the row
+    cache when the axis is the lattice's z change nothing."""
     p0 = np.asarray(case.roi_p0, dtype=float)
     p1 = np.asarray(case.roi_p1, dtype=float) + [tilt * 20.0, -tilt * 8.0, 0.0]
     c = Cylinder(p0=tuple(p0), p1=tuple(p1), radius=case.roi_radius - 2.0)
     env = cf.cavity_fill(bone, c, cf.CavityFillParams(n_layers=16, convexity=0.3))
-    ref = _loft_reference(env.layers, env.frame, env.grid_u, env.grid_v, c, VOXEL, bone.band)
-    assert np.array_equal(env.levelset.values, ref)
+    ref, offset = _loft_reference(
+        env.layers, env.frame, env.grid_u, env.grid_v, c, VOXEL, bone.band
+    )
+    got = resize(env.levelset, offset, ref.shape).values
+    assert np.array_equal(got, ref)
+    assert env.levelset.values.size < 0.8 * ref.size  # the cut grid
     assert (np.abs(ref) < bone.band).sum() > 1000

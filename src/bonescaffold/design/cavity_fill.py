@@ -1174,19 +1174,16 @@ def _loft_row(
 
 
 @njit(cache=True, parallel=True)
-def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band):
+def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band, codes):
     """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder.
 
     Per voxel: e = (1 − t)·bilinear(lo) + t·bilinear(hi), then max(e, caps, cylinder), clamped
-    to ±band. Boxes that :func:`_classify` proves constant (outside the cylinder, or every field
-    value they can read ≥ band, or ≤ −band away from the cylinder) are filled without visiting
-    the fields; the rest voxel by voxel, with the same arithmetic as a plain per-voxel loop."""
+    to ±band. Boxes that :func:`_classify` proves constant (``codes``, from :func:`_loft_codes`:
+    outside the cylinder, or every field value they can read ≥ band, or ≤ −band away from the
+    cylinder) are filled without visiting the fields; the rest voxel by voxel, with the same
+    arithmetic as a plain per-voxel loop."""
     nx, ny, nz = values.shape
     nl = ws.size
-    tmin, tmax = _tile_bounds(fills, _TILE)
-    codes = _loft_codes(
-        values.shape, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh, length, radius, band
-    )
     S = _BLOCK // 2
     # the ROI axis along the lattice's k: u and v are the same along a row (k varies only w)
     aligned = rot[0, 2] == 0.0 and rot[1, 2] == 0.0
@@ -1245,15 +1242,28 @@ def loft(layers: list[Layer], frame: Frame, gu, gv, cyl: Cylinder, voxel: float,
     lo, hi = cyl.bounds()
     offset, shape = index_box(lo, hi, voxel, pad_mm=band + voxel)
     check_grid_memory(shape, "cavity envelope")
-    values = np.empty(shape, dtype=DTYPE)
     ws = np.array([layer.w for layer in layers])
     fills = np.empty((len(layers), gu.size, gv.size))
     for m, layer in enumerate(layers):
         np.minimum(layer.fill, _FAR, out=fills[m])
-    _loft(
-        values, offset, voxel, frame.origin, frame.matrix, ws, fills,
-        gu[0], gv[0], gu[1] - gu[0], cyl.length, cyl.radius, band,
-    )  # fmt: skip
+    args = (frame.origin, frame.matrix, ws)
+    planar = (gu[0], gv[0], gu[1] - gu[0], cyl.length, cyl.radius, band)
+    tmin, tmax = _tile_bounds(fills, _TILE)
+    codes = _loft_codes(shape, offset, voxel, *args, tmin, tmax, *planar)
+    # the grid is the blocks that are not +band throughout (the cylinder's box is mostly
+    # bone and air): the same values, and every grid after it is smaller
+    S = _BLOCK // 2
+    used = [np.flatnonzero(codes.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+    if any(len(u) == 0 for u in used):
+        return LevelSet.empty(offset, (2, 2, 2), voxel, band)
+    b0 = np.array([u[0] for u in used])
+    b1 = np.array([u[-1] + 1 for u in used])
+    lo_i = S * b0
+    shape = tuple(int(x) for x in np.minimum(S * b1, shape) - lo_i)
+    offset = offset + lo_i
+    codes = np.ascontiguousarray(codes[b0[0] : b1[0], b0[1] : b1[1], b0[2] : b1[2]])
+    values = np.empty(shape, dtype=DTYPE)
+    _loft(values, offset, voxel, *args, fills, *planar, codes)
     return LevelSet(values, offset, voxel, band)
 
 
