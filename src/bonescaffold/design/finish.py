@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..kernel import composite
-from ..kernel.components import min_samples, small_component_mask
+from ..kernel.components import inside_mask, min_samples, small_component_mask
 from ..kernel.levelset import LevelSet, resize
 from .clearance import apply_clearance
 from .flanges import Flange
@@ -118,7 +118,7 @@ def finish_body(
 
     if not same_base:
         cleared = apply_clearance(_fused_on(body, plates, crop, crop), clearance_mm)
-        small, n = small_component_mask(cleared.values < 0, min_samples(frag, body.voxel))
+        small, n = small_component_mask(inside_mask(cleared.values), min_samples(frag, body.voxel))
         specks = _drop(cleared, small, np.zeros(3, dtype=np.int64)) if n else _NONE
         return done(cleared, *specks)
     assert prev is not None
@@ -211,7 +211,7 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
     n_min = min_samples(prev.min_fragment_mm3, h)
     s_lo = np.maximum(r_lo - n_min, out_box[0]) - out_box[0]
     s_hi = np.minimum(r_hi + n_min, out_box[1]) - out_box[0]
-    small, n = small_component_mask(work.values < 0, n_min, (s_lo, s_hi))
+    small, n = small_component_mask(inside_mask(work.values), n_min, (s_lo, s_hi))
     outside = np.any((local < s_lo) | (local >= s_hi), axis=1)
     kept, kept_values = local[outside], held_values[outside]
     work.values[tuple(kept.T)] = np.float32(work.band)

@@ -5,17 +5,21 @@ Whether a sample belongs to a small component only depends on the samples within
 steps of it, so the test can be run on any region of a grid with the same answer as on the
 whole grid: the workflow uses that to patch an edited scaffold without relabelling all of it.
 The search is a breadth-first walk that stops as soon as it has seen ``n_min`` samples or
-reached a sample already known to be in a large component.
+reached a sample already known to be in a large component. It runs first within each x-plane,
+the planes in parallel: a component that has ``n_min`` samples in one plane is large, which
+settles nearly every sample of a scaffold; the few left are walked in 3-D, in order.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .levelset import LevelSet
 
-_UNSEEN, _LARGE, _SMALL = 0, 1, 2
+#: sample states: not seen, in a large / a small component, on a walk's queue, or in a component
+#: of its x-plane smaller than n_min (to be walked in 3-D)
+_UNSEEN, _LARGE, _SMALL, _QUEUED, _FLAT = 0, 1, 2, 3, 4
 
 
 @njit(cache=True, inline="always")
@@ -34,50 +38,122 @@ def face_neighbour(i, j, k, d):  # pragma: no cover - jitted
     return i, j, k + 1
 
 
+@njit(cache=True, parallel=True)
+def inside_mask(values):  # pragma: no cover - jitted
+    """``values < 0`` (a level set's inside), on every thread."""
+    out = np.empty(values.shape, dtype=np.bool_)
+    for i in prange(values.shape[0]):
+        for j in range(values.shape[1]):
+            for k in range(values.shape[2]):
+                out[i, j, k] = values[i, j, k] < 0
+    return out
+
+
 @njit(cache=True)
-def _small_components(inside, n_min, lo, hi, state):  # pragma: no cover - jitted
+def _walk(inside, start, cap, n_min, queue, state, flat, axes):  # pragma: no cover - jitted
+    """Breadth-first walk of ``start``'s component over face neighbours ``axes`` (0..5, see
+    :func:`face_neighbour`) until it proves large (``cap`` samples seen, or a neighbour known
+    large) or is exhausted; marks what it saw large, else ``flat`` (True: 2-D small, left for
+    the 3-D walk) or small. Samples marked flat count as unseen. Returns True if small."""
+    nx, ny, nz = inside.shape
+    queue[0, 0], queue[0, 1], queue[0, 2] = start
+    state[start] = _QUEUED
+    head, tail, large = 0, 1, False
+    while head < tail and not large:
+        a, b, c = queue[head, 0], queue[head, 1], queue[head, 2]
+        head += 1
+        for d in axes:
+            x, y, z = face_neighbour(a, b, c, d)
+            if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                continue
+            if not inside[x, y, z]:
+                continue
+            s = state[x, y, z]
+            if s == _LARGE:
+                large = True
+                break
+            if s != _UNSEEN and s != _FLAT:
+                continue
+            if tail >= cap:
+                large = True
+                break
+            state[x, y, z] = _QUEUED
+            queue[tail, 0], queue[tail, 1], queue[tail, 2] = x, y, z
+            tail += 1
+    if not large and tail >= n_min:
+        large = True
+    mark = _LARGE if large else (_FLAT if flat else _SMALL)
+    for q in range(tail):
+        state[queue[q, 0], queue[q, 1], queue[q, 2]] = mark
+    return not large
+
+
+@njit(cache=True, parallel=True)
+def _plane_pass(inside, n_min, lo, hi, state):  # pragma: no cover - jitted
+    """The x-planes of the region in parallel: a sample whose component within its own plane
+    reaches ``n_min`` samples is in a large 3-D component (large); the others are flat. Each
+    walk stays in its plane, so threads never share a sample. Returns the flat samples of
+    the region (C order): the only ones the 3-D walk still has to start from."""
     nx, ny, nz = inside.shape
     cap = max(n_min, 1)
-    queue = np.empty((cap, 3), dtype=np.int64)
-    n_small = 0
-    for i in range(lo[0], hi[0]):
+    axes = np.array([2, 3, 4, 5])
+    counts = np.zeros(nx, dtype=np.int64)
+    for i in prange(lo[0], hi[0]):
+        queue = np.empty((cap, 3), dtype=np.int64)
+        c = 0
         for j in range(lo[1], hi[1]):
             for k in range(lo[2], hi[2]):
-                if not inside[i, j, k] or state[i, j, k] != _UNSEEN:
+                if not inside[i, j, k]:
                     continue
-                # walk the component from (i, j, k) until it proves large or is exhausted
-                queue[0, 0], queue[0, 1], queue[0, 2] = i, j, k
-                state[i, j, k] = 3  # on the queue (provisional)
-                head, tail, large = 0, 1, False
-                while head < tail and not large:
-                    a, b, c = queue[head, 0], queue[head, 1], queue[head, 2]
-                    head += 1
-                    for d in range(6):
-                        x, y, z = face_neighbour(a, b, c, d)
-                        if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                            continue
-                        if not inside[x, y, z]:
-                            continue
-                        s = state[x, y, z]
-                        if s == _LARGE:
-                            large = True
-                            break
-                        if s != _UNSEEN:
-                            continue
-                        if tail >= cap:
-                            large = True
-                            break
-                        state[x, y, z] = 3
-                        queue[tail, 0], queue[tail, 1], queue[tail, 2] = x, y, z
-                        tail += 1
-                if not large and tail >= n_min:
-                    large = True
-                mark = _LARGE if large else _SMALL
-                for q in range(tail):
-                    state[queue[q, 0], queue[q, 1], queue[q, 2]] = mark
-                if not large:
-                    n_small += 1
+                if state[i, j, k] == _UNSEEN:
+                    # next to a large sample of its plane (the usual case): large, no walk
+                    if (k > 0 and state[i, j, k - 1] == _LARGE and inside[i, j, k - 1]) or (
+                        j > 0 and state[i, j - 1, k] == _LARGE and inside[i, j - 1, k]
+                    ):
+                        state[i, j, k] = _LARGE
+                        continue
+                    _walk(inside, (i, j, k), cap, n_min, queue, state, True, axes)
+                if state[i, j, k] == _FLAT:
+                    c += 1
+        counts[i] = c
+    starts = np.zeros(nx + 1, dtype=np.int64)
+    for i in range(nx):
+        starts[i + 1] = starts[i] + counts[i]
+    seeds = np.empty((starts[nx], 3), dtype=np.int64)
+    for i in prange(lo[0], hi[0]):
+        if counts[i] == 0:
+            continue
+        q = starts[i]
+        for j in range(lo[1], hi[1]):
+            for k in range(lo[2], hi[2]):
+                if inside[i, j, k] and state[i, j, k] == _FLAT:
+                    seeds[q, 0], seeds[q, 1], seeds[q, 2] = i, j, k
+                    q += 1
+    return seeds
+
+
+@njit(cache=True)
+def _small_components(inside, n_min, seeds, state):  # pragma: no cover - jitted
+    """The 3-D walk from every seed still flat, in order; returns the small components' count."""
+    cap = max(n_min, 1)
+    queue = np.empty((cap, 3), dtype=np.int64)
+    axes = np.arange(6)
+    n_small = 0
+    for s in range(seeds.shape[0]):
+        i, j, k = seeds[s, 0], seeds[s, 1], seeds[s, 2]
+        if state[i, j, k] == _FLAT:
+            n_small += _walk(inside, (i, j, k), cap, n_min, queue, state, False, axes)
     return n_small
+
+
+@njit(cache=True, parallel=True)
+def _is_small(state):  # pragma: no cover - jitted
+    out = np.empty(state.shape, dtype=np.bool_)
+    for i in prange(state.shape[0]):
+        for j in range(state.shape[1]):
+            for k in range(state.shape[2]):
+                out[i, j, k] = state[i, j, k] == _SMALL
+    return out
 
 
 def small_component_mask(
@@ -98,8 +174,11 @@ def small_component_mask(
         lo = np.clip(np.asarray(region[0], dtype=np.int64), 0, shape)
         hi = np.clip(np.asarray(region[1], dtype=np.int64), 0, shape)
     state = np.zeros(inside.shape, dtype=np.uint8)
-    n = _small_components(inside, int(n_min), lo, hi, state)
-    return state == _SMALL, int(n)
+    if np.any(hi <= lo):
+        return np.zeros(inside.shape, dtype=np.bool_), 0
+    seeds = _plane_pass(inside, int(n_min), lo, hi, state)
+    n = _small_components(inside, int(n_min), seeds, state)
+    return _is_small(state), int(n)
 
 
 def min_samples(min_volume_mm3: float, voxel: float) -> int:
@@ -116,7 +195,9 @@ def drop_small_components(
 ) -> tuple[LevelSet, int]:
     """``ls`` with the inside components smaller than ``min_volume_mm3`` set to background
     (in ``ls`` itself with ``inplace``, for a grid the caller just made)."""
-    small, n = small_component_mask(ls.values < 0, min_samples(min_volume_mm3, ls.voxel), region)
+    small, n = small_component_mask(
+        inside_mask(ls.values), min_samples(min_volume_mm3, ls.voxel), region
+    )
     if n == 0:
         return ls, 0
     out = ls if inplace else ls.copy()
