@@ -86,6 +86,33 @@ def test_plate_layer_is_exact_near_its_upper_face(ball_and_block, thickness):
     assert np.array_equal(layer[inside], np.minimum(-local.values[inside], local.band))
 
 
+def test_a_flange_is_reused_only_when_nothing_it_reads_changed(ball_and_block):
+    bone, block = ball_and_block
+    line = ((R + 0.3, -6.0, 0.0), (R + 0.3, 6.0, 0.0))
+    p = flanges.FlangeParams(line=line, width=6.0, thickness=2.0, root=1.0)
+    fl = flanges.build_flange(p, flanges.support_surface(bone, block), bone)
+    # a part 8 mm off the plate: inside the line's search box, outside what the plate reads
+    far = fields.box((R + 6.0, -3.0, 8.0), (R + 9.0, 3.0, 11.0), H)
+    assert flanges.build_flange(p, flanges.support_surface(bone, block, far), bone, prev=fl) is fl
+    # other parameters, or a part next to the plate: rebuilt, as from scratch
+    near = fields.box((R - 0.5, 7.0, -1.0), (R + 1.0, 9.0, 1.0), H)
+    for q, sup in (
+        (p.model_copy(update={"width": 5.0}), flanges.support_surface(bone, block)),
+        (p, flanges.support_surface(bone, block, near)),
+    ):
+        again = flanges.build_flange(q, sup, bone, prev=fl)
+        cold = flanges.build_flange(q, sup, bone)
+        assert again is not fl
+        assert again.plate.offset.tolist() == cold.plate.offset.tolist()
+        assert again.plate.values.tobytes() == cold.plate.values.tobytes()
+        assert again.solid_region.values.tobytes() == cold.solid_region.values.tobytes()
+    # the disk cache pickles flanges; what was read is left out (a loaded flange is rebuilt)
+    import pickle
+
+    loaded = pickle.loads(pickle.dumps(fl))
+    assert loaded.reads is None and loaded.plate.values.tobytes() == fl.plate.values.tobytes()
+
+
 def test_flange_rejects_a_line_far_from_everything(ball_and_block):
     bone, _ = ball_and_block
     sup = flanges.support_surface(bone)

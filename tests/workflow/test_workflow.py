@@ -106,6 +106,39 @@ def test_flange_edit_patches_to_exactly_the_cold_result(edit):
         assert a.values.tobytes() == b.values.tobytes(), name
 
 
+def _guide_moved(r, dx: float):
+    curve = [(x + dx, y, z) for x, y, z in r.guided.curves[0]]
+    return {"guided": r.guided.model_copy(update={"curves": (tuple(curve),)})}
+
+
+@pytest.mark.parametrize("edit", ["guide", "approach", "convexity"])
+def test_body_edit_finishes_to_exactly_the_cold_result(edit):
+    """A body edit: where the body changed in one place (a guide curve moved) its finish is
+    patched, elsewhere it starts over; either way the solids are byte-identical to the edited
+    recipe run from scratch."""
+    r = phantom_recipe(two_bodies=True, voxel=0.4, porous=False)
+    wf = Workflow(r)
+    wf.get("solids")
+    update = {
+        "guide": _guide_moved(r, 0.6),
+        "approach": {
+            "approach": [r.approach[0].model_copy(update={"angle_deg": 10.0}), r.approach[1]]
+        },
+        "convexity": {"cavity": r.cavity.model_copy(update={"convexity": 0.3})},
+    }[edit]
+    r2 = r.model_copy(update=update)
+    wf2 = wf.edit(r2)
+    patched = wf2.get("solids")
+    took_patch = [wf2.get(f"solid_{b}").patched is not None for b in r.bodies]
+    if edit == "guide":
+        assert any(took_patch)
+    cold = Workflow(r2).get("solids")
+    for name in cold.solids:
+        a, b = patched.solids[name], cold.solids[name]
+        assert a.shape == b.shape and a.offset.tolist() == b.offset.tolist(), name
+        assert a.values.tobytes() == b.values.tobytes(), name
+
+
 def test_convexity_edit_keeps_sections(warm):
     cavity = warm.recipe.cavity.model_copy(update={"convexity": 0.3})
     ran = _rerun(warm, cavity=cavity)

@@ -7,7 +7,9 @@ Every step is local: a sample of the result depends only on the inputs within a 
 only the flanges change, :func:`finish_body` recomputes the box around the plates that changed
 (old and new) and keeps the previous result everywhere else, and the result is byte-identical
 to finishing from scratch (the workflow tests compare both). That is what makes a flange edit
-cost a flange, not a scaffold.
+cost a flange, not a scaffold. The same holds when the body itself changes in one place (a
+guide curve moved): the box of the samples that differ is patched, unless it is most of the
+body (an approach or convexity edit), where starting over is cheaper.
 """
 
 from __future__ import annotations
@@ -101,14 +103,21 @@ def finish_body(
     plates = [f.plate for f in flanges]
     frag = min_fragment(body.voxel)
     region = composite.union_all([f.solid_region for f in flanges]) if flanges else None
-    same_base = (
-        prev is not None
-        and prev.body is body
-        and prev.clearance_mm == clearance_mm
-        and prev.min_fragment_mm3 == frag
+    same_rules = (
+        prev is not None and prev.clearance_mm == clearance_mm and prev.min_fragment_mm3 == frag
     )
+    same_base = same_rules and prev.body is body
     body_box = prev.body_box if same_base else _inside_box(body)
     crop = _crop_box(body, body_box, plates)
+    changed = None  # the box of the body's samples that differ from the previous body's
+    if same_rules and not same_base and body_box is not None and prev.body_box is not None:
+        changed = _changed_box(prev.body, body)
+        if changed is None:
+            same_base = True
+        else:
+            r = _reach(prev)
+            window = (np.maximum(changed[0] - r, crop[0]), np.minimum(changed[1] + r, crop[1]))
+            same_base = _volume(window) <= PATCH_SHARE * _volume(crop)
 
     def done(solid: LevelSet, specks, values, patched: Box | None = None) -> FinishedBody:
         return FinishedBody(
@@ -122,7 +131,66 @@ def finish_body(
         specks = _drop(cleared, small, np.zeros(3, dtype=np.int64)) if n else _NONE
         return done(cleared, *specks)
     assert prev is not None
-    return done(*_patch(prev, body, flanges, plates, crop))
+    return done(*_patch(prev, body, flanges, plates, crop, changed))
+
+
+#: a changed body is patched when the box it recomputes (its changed samples' box grown by
+#: the reach) is at most this share of the crop box; beyond, starting over is as fast
+PATCH_SHARE = 0.5
+
+
+def _reach(prev: FinishedBody) -> int:
+    """Samples (a margin over the rebuild's band and the clearance) within which a change of
+    the fused field can change the cleared one."""
+    return int(np.ceil((prev.solid.band + abs(prev.clearance_mm)) / prev.solid.voxel)) + 3
+
+
+def _volume(box: Box) -> float:
+    return float(np.prod(np.maximum(box[1] - box[0], 0)))
+
+
+def _changed_box(a: LevelSet, b: LevelSet) -> Box | None:
+    """Index bounds [lo, hi) of the samples where ``a`` and ``b`` differ (background +band
+    outside each grid), or None."""
+    lo = np.minimum(a.offset, b.offset)
+    hi = np.maximum(a.offset + np.asarray(a.shape), b.offset + np.asarray(b.shape))
+    rows = _diff_rows(
+        a.values, a.offset - lo, b.values, b.offset - lo, hi - lo,
+        np.float32(a.band), np.float32(b.band),
+    )  # fmt: skip
+    hit = np.flatnonzero(rows[:, 1] >= 0)
+    if len(hit) == 0:
+        return None
+    r = rows[hit]
+    return (
+        lo + np.array([hit[0], r[:, 0].min(), r[:, 2].min()]),
+        lo + np.array([hit[-1], r[:, 1].max(), r[:, 3].max()]) + 1,
+    )
+
+
+@njit(cache=True, parallel=True)
+def _diff_rows(av, ao, bv, bo, shape, aband, bband):  # pragma: no cover - jitted
+    """Per x index of the union box: (j_lo, j_hi, k_lo, k_hi) of the samples where the two
+    grids differ (j_hi = -1 where none)."""
+    rows = np.empty((shape[0], 4), dtype=np.int64)
+    for i in prange(shape[0]):
+        jl, jh, kl, kh = shape[1], -1, shape[2], -1
+        ia, ib = i - ao[0], i - bo[0]
+        for j in range(shape[1]):
+            ja, jb = j - ao[1], j - bo[1]
+            for k in range(shape[2]):
+                ka, kb = k - ao[2], k - bo[2]
+                x = aband
+                if 0 <= ia < av.shape[0] and 0 <= ja < av.shape[1] and 0 <= ka < av.shape[2]:
+                    x = av[ia, ja, ka]
+                y = bband
+                if 0 <= ib < bv.shape[0] and 0 <= jb < bv.shape[1] and 0 <= kb < bv.shape[2]:
+                    y = bv[ib, jb, kb]
+                if x != y:
+                    jl, jh = min(jl, j), max(jh, j)
+                    kl, kh = min(kl, k), max(kh, k)
+        rows[i, 0], rows[i, 1], rows[i, 2], rows[i, 3] = jl, jh, kl, kh
+    return rows
 
 
 #: no specks: (k, 3) lattice indices and (k,) values with k = 0
@@ -170,11 +238,12 @@ def _take_and_clear(values, mask, starts, band, idx, out):  # pragma: no cover -
                     q += 1
 
 
-def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
-    """(solid, specks, speck values, patched box) for new flanges on the body of ``prev``."""
+def _patch(prev: FinishedBody, body, flanges, plates, crop, changed: Box | None = None) -> tuple:
+    """(solid, specks, speck values, patched box) for new flanges on the body of ``prev``, or
+    on a body that differs from it only in the box ``changed``."""
     old = {id(f): f for f in prev.flanges}
     new = {id(f): f for f in flanges}
-    changed = [f for k, f in old.items() if k not in new] + [
+    moved = [f for k, f in old.items() if k not in new] + [
         f for k, f in new.items() if k not in old
     ]
     h = body.voxel
@@ -188,11 +257,11 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop) -> tuple:
     held = np.all((local >= 0) & (local < np.asarray(out_shape)), axis=1)
     local, held_values = local[held], prev.speck_values[held]
     # a plate differs from the background only where its value is below the band
-    dirty = _join([_inside_box(f.plate, f.plate.band) for f in changed])
+    dirty = _join([_inside_box(f.plate, f.plate.band) for f in moved] + [changed])
     # samples whose cleared value can change: within the rebuild's reach of a changed plate.
     # Where the crop box moved, the samples entering or leaving it are far-field (the crop
     # keeps the band + 2 samples around the inside), so they hold the background either way.
-    reach = int(np.ceil((prev.solid.band + abs(prev.clearance_mm)) / h)) + 3
+    reach = _reach(prev)
     if dirty is not None:
         r_lo = np.maximum(dirty[0] - reach, out_box[0])
         r_hi = np.minimum(dirty[1] + reach, out_box[1])

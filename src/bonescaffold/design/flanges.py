@@ -21,6 +21,7 @@ distance to its nearest surface point, exactly where the plate needs it.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +103,38 @@ class Flange:
     projected: np.ndarray  # (n, 3) the projected line on the surface, world mm
     normals: np.ndarray  # (n, 3) outward surface normals along it
     holes: np.ndarray  # (k, 2, 3) screw-hole axes (from below the surface to above the plate)
+    reads: _Reads | None = None  # what it was built from, to tell when a rebuild would repeat it
+
+    def __getstate__(self):
+        # (the reads hold weak references; a flange loaded from disk is simply rebuilt)
+        return {**self.__dict__, "reads": None}
+
+
+@dataclass
+class _Reads:
+    """Everything :func:`build_flange` read past the projected line: equal reads give an equal
+    flange (the same arithmetic on the same numbers)."""
+
+    params: FlangeParams
+    support: LevelSet  # the support on the plate's box + pad (the plate layer's input)
+    solid_plate: np.ndarray  # the body on the plate's box (the touch test)
+    solid_region: np.ndarray  # the body on the solid region's box
+    shadow: tuple  # (weak references to the shadow grid and the bone, direction) or None
+
+    def same_shadow(self, shadow) -> bool:
+        now = _shadow_id(shadow)
+        if self.shadow is None or now is None:
+            return self.shadow is None and now is None
+        (g0, b0, d0), (g1, b1, d1) = self.shadow, now
+        return g0() is g1() and b0() is b1() and np.array_equal(d0, d1)
+
+
+def _shadow_id(shadow) -> tuple | None:
+    if shadow is None:
+        return None
+    if isinstance(shadow, Shadow):
+        return weakref.ref(shadow.grid), weakref.ref(shadow.bone), np.asarray(shadow.direction)
+    return weakref.ref(shadow), weakref.ref(shadow), np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -382,6 +415,8 @@ def build_flange(
     support: Support,
     solid: LevelSet,
     shadow: LevelSet | Shadow | None = None,
+    *,
+    prev: Flange | None = None,
 ) -> Flange:
     """One flange on ``support`` (bone ∪ scaffold bodies, :func:`support_surface`).
 
@@ -389,9 +424,17 @@ def build_flange(
     the flange does not stop its body from sliding in. A :class:`~.approach.Shadow` covers
     the whole plate even where it reaches past the grid computed for the ROI; a bare level
     set trims only where it has samples.
+
+    ``prev``: a flange built before (on other bodies, say after a guide curve moved). When
+    its line projects to the same points and everything it read around its plate is the
+    same, it is returned as it is: an edit elsewhere on the scaffold costs this flange its
+    projection and a comparison.
     """
     t = params.thickness
     proj = project_line(support, params.line)
+    pad = int(np.ceil((t + support.band) / support.voxel)) + 1
+    if prev is not None and _repeats(prev, params, proj, support, solid, shadow, pad):
+        return prev
     # the footprint: capsules along the projected line, ~TUBE_STEP_MM long (a capsule per
     # voxel would rasterise the same samples a dozen times over)
     k = max(1, int(round(TUBE_STEP_MM / support.voxel)))
@@ -401,7 +444,6 @@ def build_flange(
     segs = np.stack([proj[idx][:-1], proj[idx][1:]], axis=1)
     tube = fields.capsules(segs, 0.5 * widths, support.voxel, band=support.band)
     # the plate lies inside the tube; the surface it measures its height to may lie beyond
-    pad = int(np.ceil((t + support.band) / tube.voxel)) + 1
     sites = support.box(tube.offset - pad, tuple(int(x + 2 * pad) for x in tube.shape))
     sl = tuple(slice(pad, pad + n) for n in tube.shape)
     sup = LevelSet(sites.values[sl], tube.offset, tube.voxel, sites.band)
@@ -412,6 +454,7 @@ def build_flange(
     for p0, p1 in holes:
         hole = fields.cylinder(p0, p1, 0.5 * params.screw_diameter, plate.voxel, band=plate.band)
         plate = composite.difference(plate, hole)
+    shadow_in = shadow
     if isinstance(shadow, Shadow):
         shadow = shadow.on(plate.offset, plate.shape)
     if shadow is not None:
@@ -426,8 +469,39 @@ def build_flange(
             f"flange at {np.round(params.line, 1).tolist()} does not touch scaffold body "
             f"{params.body!r}: start its line over the scaffold so the plate is fused to it"
         )
-    region = _solid_region(params, proj, normals, plate, solid)
-    return Flange(plate, region, proj, normals, holes)
+    region, region_box = _solid_region(params, proj, normals, plate, solid)
+    reads = _Reads(
+        params, sites, resize(solid, plate.offset, plate.shape).values,
+        _region_values(solid, region_box), _shadow_id(shadow_in),
+    )  # fmt: skip
+    return Flange(plate, region, proj, normals, holes, reads)
+
+
+def _region_values(solid: LevelSet, box) -> np.ndarray | None:
+    return None if box is None else resize(solid, *box).values
+
+
+def _repeats(prev: Flange, params, proj, support: Support, solid, shadow, pad: int) -> bool:
+    """Would building ``params`` again give ``prev``? (Same line feet, same reads.)"""
+    r = prev.reads
+    if r is None or r.params != params or not np.array_equal(proj, prev.projected):
+        return False
+    if not r.same_shadow(shadow):
+        return False
+    # the plate's box follows from the feet and the parameters: it is prev's
+    box = prev.plate.offset - pad, tuple(int(x + 2 * pad) for x in prev.plate.shape)
+    if not np.array_equal(support.box(*box).values, r.support.values):
+        return False
+    if not np.array_equal(_normals(support, proj), prev.normals):
+        return False
+    if not np.array_equal(resize(solid, prev.plate.offset, prev.plate.shape).values, r.solid_plate):
+        return False
+    region_box = _region_box(params, proj, prev.normals, solid)
+    return _same_optional(_region_values(solid, region_box), r.solid_region)
+
+
+def _same_optional(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
 
 def _touches(plate: LevelSet, solid: LevelSet) -> bool:
@@ -474,7 +548,35 @@ def _screw_holes(params: FlangeParams, proj, normals) -> np.ndarray:
 
 
 def _solid_region(params: FlangeParams, proj, normals, plate: LevelSet, solid: LevelSet):
-    """plate ∪ (solid ∩ oriented box under the plate): the part kept solid."""
+    """(plate ∪ (solid ∩ oriented box under the plate), the index box of the body it read):
+    the part kept solid."""
+    frame = _region_frame(params, proj, normals)
+    if frame is None:
+        return plate, None
+    centre, axes, half = frame
+    off, shape = _region_box(params, proj, normals, solid)
+    local = resize(solid, off, shape)
+    root = _in_oriented_box(
+        local.values, local.offset, local.voxel, centre, axes, half, np.float32(local.band)
+    )
+    region = composite.union(plate, LevelSet(root, local.offset, local.voxel, local.band))
+    return region, (off, shape)
+
+
+def _region_box(params: FlangeParams, proj, normals, solid: LevelSet):
+    """The index box (offset, shape) of the body the solid region reads, or None."""
+    frame = _region_frame(params, proj, normals)
+    if frame is None:
+        return None
+    centre, axes, half = frame
+    reach = np.abs(axes).T @ half  # half-extents of the oriented box's axis-aligned bounds
+    return index_box(centre - reach, centre + reach, solid.voxel, pad_mm=solid.band)
+
+
+def _region_frame(params: FlangeParams, proj, normals):
+    """(centre, axes, half-extents) of the oriented box under the plate, or None (no root)."""
+    if params.root <= 0:
+        return None
     along = proj[-1] - proj[0]
     length = float(np.linalg.norm(along))
     tdir = along / length
@@ -493,16 +595,7 @@ def _solid_region(params: FlangeParams, proj, normals, plate: LevelSet, solid: L
             0.5 * params.root + params.thickness,
         ]
     )
-    if params.root <= 0:
-        return plate
-    axes = np.stack([tdir, across, n])
-    reach = np.abs(axes).T @ half  # half-extents of the oriented box's axis-aligned bounds
-    off, shape = index_box(centre - reach, centre + reach, solid.voxel, pad_mm=solid.band)
-    local = resize(solid, off, shape)
-    root = _in_oriented_box(
-        local.values, local.offset, local.voxel, centre, axes, half, np.float32(local.band)
-    )
-    return composite.union(plate, LevelSet(root, local.offset, local.voxel, local.band))
+    return centre, np.stack([tdir, across, n]), half
 
 
 def add_flanges(solid: LevelSet, flanges: list[Flange]) -> tuple[LevelSet, LevelSet | None]:

@@ -149,12 +149,15 @@ def bodies_stage(p: dict, envelope: LevelSet, bone: LevelSet, *shadows: LevelSet
     return Bodies(cropped, two.directions, two.order, plane)
 
 
-def flange_stage(p: dict, bone: LevelSet, bodies: Bodies, shadow: LevelSet) -> flanges.Flange:
-    """One flange on bone ∪ bodies, trimmed by its body's shadow over the whole plate."""
+def flange_stage(
+    p: dict, bone: LevelSet, bodies: Bodies, shadow: LevelSet, prev=None
+) -> flanges.Flange:
+    """One flange on bone ∪ bodies, trimmed by its body's shadow over the whole plate; the
+    previous flange itself when the edit did not reach what it is built from."""
     fp = flanges.FlangeParams(**p["flange"])
     support = flanges.support_surface(bone, *bodies.solids.values())
     sh = approach_mod.Shadow(shadow, bone, bodies.directions[fp.body])
-    return flanges.build_flange(fp, support, bodies.solids[fp.body], shadow=sh)
+    return flanges.build_flange(fp, support, bodies.solids[fp.body], shadow=sh, prev=prev)
 
 
 def solid_body_stage(p: dict, bodies: Bodies, *flange_list, prev=None) -> FinishedBody:
@@ -379,6 +382,7 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 ("bone", "bodies", f"shadow_{f.body}"),
                 lambda r, i=i: {"flange": r.flange[i].model_dump(mode="json")},
                 flange_stage,
+                incremental=True,
             )
         )
     for name in bodies:
