@@ -280,11 +280,17 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop, changed: Box | None 
     n_min = min_samples(prev.min_fragment_mm3, h)
     s_lo = np.maximum(r_lo - n_min, out_box[0]) - out_box[0]
     s_hi = np.minimum(r_hi + n_min, out_box[1]) - out_box[0]
-    small, n = small_component_mask(inside_mask(work.values), n_min, (s_lo, s_hi))
+    # (a walk sees at most n_min samples: a box n_min wider holds every walk from the region)
+    e_lo = np.maximum(s_lo - n_min, 0)
+    e_hi = np.minimum(s_hi + n_min, np.asarray(out_shape))
+    esl = tuple(slice(int(a), int(b)) for a, b in zip(e_lo, e_hi, strict=True))
+    small, n = small_component_mask(
+        inside_mask(work.values[esl]), n_min, (s_lo - e_lo, s_hi - e_lo)
+    )
     outside = np.any((local < s_lo) | (local >= s_hi), axis=1)
     kept, kept_values = local[outside], held_values[outside]
     work.values[tuple(kept.T)] = np.float32(work.band)
-    ssl = tuple(slice(int(a), int(b)) for a, b in zip(s_lo, s_hi, strict=True))
+    ssl = tuple(slice(int(a), int(b)) for a, b in zip(s_lo - e_lo, s_hi - e_lo, strict=True))
     fresh, fresh_values = _drop(work, small[ssl], s_lo) if n else _NONE
     specks = np.concatenate([kept + out_box[0], fresh])
     return work, specks, np.concatenate([kept_values, fresh_values]), (r_lo, r_hi)
