@@ -112,11 +112,12 @@ def finish_body(
     changed = None  # the box of the body's samples that differ from the previous body's
     if same_rules and not same_base and body_box is not None and prev.body_box is not None:
         changed = _changed_box(prev.body, body)
-        if changed is None:
+        dirty = _join([_plate_box(f) for f in _moved(prev.flanges, flanges)] + [changed])
+        if dirty is None:
             same_base = True
-        else:
+        else:  # the box the patch would recompute
             r = _reach(prev)
-            window = (np.maximum(changed[0] - r, crop[0]), np.minimum(changed[1] + r, crop[1]))
+            window = (np.maximum(dirty[0] - r, crop[0]), np.minimum(dirty[1] + r, crop[1]))
             same_base = _volume(window) <= PATCH_SHARE * _volume(crop)
 
     def done(solid: LevelSet, specks, values, patched: Box | None = None) -> FinishedBody:
@@ -134,9 +135,23 @@ def finish_body(
     return done(*_patch(prev, body, flanges, plates, crop, changed))
 
 
-#: a changed body is patched when the box it recomputes (its changed samples' box grown by
-#: the reach) is at most this share of the crop box; beyond, starting over is as fast
+#: a changed body is patched when the box it recomputes (its changed samples' and moved
+#: plates' box grown by the reach) is at most this share of the crop box; beyond, starting
+#: over is as fast (measured: 0.4 of the box patched in 0.85 of the time, 0.67 in the same)
 PATCH_SHARE = 0.5
+
+
+def _moved(old_flanges, new_flanges) -> list[Flange]:
+    """The flanges in one list and not the other (by identity: an unchanged flange stage
+    hands back the same object)."""
+    old = {id(f): f for f in old_flanges}
+    new = {id(f): f for f in new_flanges}
+    return [f for k, f in old.items() if k not in new] + [f for k, f in new.items() if k not in old]
+
+
+def _plate_box(f: Flange) -> Box | None:
+    """Where a plate differs from the background: its values below the band."""
+    return _inside_box(f.plate, f.plate.band)
 
 
 def _reach(prev: FinishedBody) -> int:
@@ -241,11 +256,7 @@ def _take_and_clear(values, mask, starts, band, idx, out):  # pragma: no cover -
 def _patch(prev: FinishedBody, body, flanges, plates, crop, changed: Box | None = None) -> tuple:
     """(solid, specks, speck values, patched box) for new flanges on the body of ``prev``, or
     on a body that differs from it only in the box ``changed``."""
-    old = {id(f): f for f in prev.flanges}
-    new = {id(f): f for f in flanges}
-    moved = [f for k, f in old.items() if k not in new] + [
-        f for k, f in new.items() if k not in old
-    ]
+    moved = _moved(prev.flanges, flanges)
     h = body.voxel
     # the cleared grid's box: the crop box grown as the clearance's rebuild grows it
     grow = prev.solid.offset - prev.crop[0]
@@ -257,7 +268,7 @@ def _patch(prev: FinishedBody, body, flanges, plates, crop, changed: Box | None 
     held = np.all((local >= 0) & (local < np.asarray(out_shape)), axis=1)
     local, held_values = local[held], prev.speck_values[held]
     # a plate differs from the background only where its value is below the band
-    dirty = _join([_inside_box(f.plate, f.plate.band) for f in moved] + [changed])
+    dirty = _join([_plate_box(f) for f in moved] + [changed])
     # samples whose cleared value can change: within the rebuild's reach of a changed plate.
     # Where the crop box moved, the samples entering or leaving it are far-field (the crop
     # keeps the band + 2 samples around the inside), so they hold the background either way.
