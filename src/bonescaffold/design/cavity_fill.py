@@ -92,6 +92,7 @@ class Layer:
     bone_curves: list = field(default_factory=list)  # closed zero-level curves of ``bone``
     bone_exact_mm: float = np.inf  # beyond it ``bone`` is clamped; see :func:`bone_field`
     support: np.ndarray | None = None  # the hull's support function (:func:`_support`)
+    bone_far: np.ndarray | None = None  # :func:`bone_field`, made with the section
 
 
 @dataclass
@@ -633,7 +634,8 @@ def _bone_section(bone: LevelSet, frame: Frame, w: float, gu, gv, cyl_radius: fl
 def bone_field(layer: Layer, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
     """The layer's full 2-D signed distance to the bone section: the sampled values within
     ``bone_exact_mm`` of the surface, the 2-D distance to the section's contours beyond (where
-    the sampled field is clamped). Only the convexity morph reads it, so it is computed then."""
+    the sampled field is clamped). Only the convexity morph reads it, but it is made with the
+    section (``Layer.bone_far``, ~2 ms a plane at 0.2 mm): a convexity edit then only blends."""
     b = layer.bone
     if layer.bone_curves:
         far = polyline_distance(gu, gv, layer.bone_curves, layer.bone_exact_mm + gu[1] - gu[0])
@@ -728,6 +730,8 @@ def compute_sections(
         )
         for w, (b, c, p), sp in zip(ws, secs, sup, strict=True)
     ]
+    for la in layers:
+        la.bone_far = bone_field(la, gu, gv)
     return layers, frame, gu, gv
 
 
@@ -787,6 +791,7 @@ def add_guide_planes(
                 support=sup[w],
             )
         )
+        new[-1].bone_far = bone_field(new[-1], gu, gv)
     return sorted([*layers, *new], key=lambda la: la.w)
 
 
@@ -809,7 +814,8 @@ def apply_fill(
         if convexity == 0.0:
             fill = layer.hull
         else:
-            fill = (1.0 - convexity) * layer.hull + convexity * bone_field(layer, gu, gv)
+            far = layer.bone_far if layer.bone_far is not None else bone_field(layer, gu, gv)
+            fill = (1.0 - convexity) * layer.hull + convexity * far
         targets: list[np.ndarray] = []
         for q in curves:
             for t in _plane_crossings(q, layer.w):

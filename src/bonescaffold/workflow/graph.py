@@ -22,7 +22,7 @@ from typing import Any
 from ..atomic import atomic_open
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 #: share of the machine's RAM the in-memory results may hold before old ones are dropped,
 MEMORY_SHARE = 0.4
 #: and at most this much: beyond the current recipe's results that is ~4 two-body edits at
