@@ -92,7 +92,7 @@ class Layer:
     bone_curves: list = field(default_factory=list)  # closed zero-level curves of ``bone``
     bone_exact_mm: float = np.inf  # beyond it ``bone`` is clamped; see :func:`bone_field`
     support: np.ndarray | None = None  # the hull's support function (:func:`_support`)
-    bone_far: np.ndarray | None = None  # :func:`bone_field`, made with the section
+    bone_far: np.ndarray | None = None  # :func:`bone_field`, made with a base plane's section
 
 
 @dataclass
@@ -634,8 +634,9 @@ def _bone_section(bone: LevelSet, frame: Frame, w: float, gu, gv, cyl_radius: fl
 def bone_field(layer: Layer, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
     """The layer's full 2-D signed distance to the bone section: the sampled values within
     ``bone_exact_mm`` of the surface, the 2-D distance to the section's contours beyond (where
-    the sampled field is clamped). Only the convexity morph reads it, but it is made with the
-    section (``Layer.bone_far``, ~2 ms a plane at 0.2 mm): a convexity edit then only blends."""
+    the sampled field is clamped). Only the convexity morph reads it. The base planes make it
+    with their section (``Layer.bone_far``, ~2 ms a plane at 0.2 mm), so a convexity edit
+    only blends there; a guide edit, which re-makes the guide planes, does not pay for it."""
     b = layer.bone
     if layer.bone_curves:
         far = polyline_distance(gu, gv, layer.bone_curves, layer.bone_exact_mm + gu[1] - gu[0])
@@ -791,7 +792,6 @@ def add_guide_planes(
                 support=sup[w],
             )
         )
-        new[-1].bone_far = bone_field(new[-1], gu, gv)
     return sorted([*layers, *new], key=lambda la: la.w)
 
 
