@@ -154,12 +154,17 @@ def _march(
                 src, k_first, iu + u0 + a * k_first, iv + v0 + b * k_first, rect, far
             )
     kb = k_first
+    # every line outside [lu0, lu1] × [lv0, lv1] has never been visited: its state is far
+    lu0, lu1, lv0, lv1 = nu, -1, nv, -1
     while True:
         kn = kb + step  # look one slice ahead to bound the dip before this one
         # a line whose samples at kb − step, kb and kb + step are all far keeps its state and
         # its (far) history: only the lines near this slice's bone are visited
         iu0, iu1 = _active_lines(rect, kb, step, a, u0, nu, 0, 1)
         iv0, iv1 = _active_lines(rect, kb, step, b, v0, nv, 2, 3)
+        if iu0 <= iu1 and iv0 <= iv1:
+            lu0, lu1 = min(lu0, iu0), max(lu1, iu1)
+            lv0, lv1 = min(lv0, iv0), max(lv1, iv1)
         for iu in prange(iu0, iu1 + 1):
             u = iu + u0
             for iv in range(iv0, iv1 + 1):
@@ -181,8 +186,27 @@ def _march(
             fy0 = int(np.floor(ys))
             fx = xs - fx0
             fy = ys - fy0
+            # the read-out where all four lines are far, in the same arithmetic
+            acc_far = 0.0
+            for di in range(2):
+                wi = fx if di else 1.0 - fx
+                for dj in range(2):
+                    wj = fy if dj else 1.0 - fy
+                    acc_far += wi * wj * far
             for i in prange(m0):
+                # the j whose lines (j + fy0, j + fy0 + 1) may have been visited, if row i's do
+                j0, j1 = 0, -1
+                if lu0 <= i + fx0 + 1 and i + fx0 <= lu1:
+                    j0, j1 = max(lv0 - fy0 - 1, 0), min(lv1 - fy0, m1 - 1)
                 for j in range(m1):
+                    if j < j0 or j > j1:
+                        acc = acc_far
+                        si, sj = i + o0, j + o1
+                        if 0 <= si < n0 and 0 <= sj < n1 and 0 <= kb < n2:
+                            v = src[si, sj, kb]
+                            acc = v if v < acc else acc
+                        out[i, j, k] = acc
+                        continue
                     acc = 0.0
                     for di in range(2):
                         wi = fx if di else 1.0 - fx
