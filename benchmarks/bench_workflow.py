@@ -117,13 +117,17 @@ def one(
         for label, update in _edits(r, rep).items():
             wf2 = wf.edit(r.model_copy(update=update))
             geo = _timed(wf2, GEOMETRY)
+            solid_stages = dict(wf2.graph.timings)
             full = geo + _timed(wf2, rest)
-            runs.setdefault(label, []).append((geo, full, sorted(wf2.graph.ran)))
+            runs.setdefault(label, []).append((geo, full, sorted(wf2.graph.ran), solid_stages))
             # the next edit starts again from the original recipe, as a surgeon trying options
             _timed(wf, GEOMETRY + rest)
     for label, rr in runs.items():
+        names = {n for x in rr for n in x[3]}
+        per_stage = {n: statistics.median(x[3].get(n, 0.0) for x in rr) for n in names}
         res["edits"][label] = (
             statistics.median(x[0] for x in rr), statistics.median(x[1] for x in rr), rr[0][2],
+            per_stage,
         )  # fmt: skip
     res["peak_rss_cold_mb"] = rss_cold
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -187,6 +191,17 @@ def main() -> None:
         )
         ran = ", ".join(results[hs[-1]]["edits"][label][2])
         print(f"| {label} | {cells} | {ran} |")
+    edits = results[hs[-1]]["edits"]
+    order = [s for s in stages if any(e[3].get(s, 0.0) >= 0.005 for e in edits.values())]
+    print(
+        f"\nWhere the solid geometry's time goes at {hs[-1]} mm: median seconds of each stage "
+        "(blank: not re-run)\n"
+    )
+    print("| stage | " + " | ".join(edits) + " |")
+    print("|---|" + "---|" * len(edits))
+    for st in order:
+        cells = " | ".join(f"{e[3][st]:.3f}" if st in e[3] else "" for e in edits.values())
+        print(f"| {st} | {cells} |")
 
 
 if __name__ == "__main__":
