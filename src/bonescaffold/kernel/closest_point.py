@@ -58,6 +58,8 @@ _TINY = 1e-12
 #: treat a row cut's w coefficient below _FM_TINY as zero
 _FM_MAX_INV = 20.0
 _FM_TINY = 1e-9
+#: regions whose index box has at most this many columns skip the Fourier–Motzkin bounds
+_FM_MIN_COLUMNS = 24
 #: lattice indices are below this in magnitude (a 10 m box at 1 µm)
 _MAX_INDEX = 1e7
 #: at most this many half-spaces per region; a region cut by fewer is only larger
@@ -254,7 +256,9 @@ def _scan(out, lo, hi, col, nc, kind, buf):  # pragma: no cover - jitted
     # rows, and which samples are visited is still decided per column by every cut.
     kc0, kc1 = float(lo[col]), float(hi[col])
     nw0 = nw1 = nw2 = 0  # counts of w-upper, w-lower and w-free cuts in cut2[0], [1], [2]
-    for i in range(n_up + 1):
+    # a region of few columns is cheaper to scan column by column than to bound first
+    few = (hi[a0] - lo[a0] + 1) * (hi[a1] - lo[a1] + 1) <= _FM_MIN_COLUMNS
+    for i in range(0 if few else n_up + 1):
         if i < n_up and up[i, 3] > _FM_MAX_INV:
             continue
         for j in range(n_dn + 1):
