@@ -80,3 +80,17 @@ def test_nothing_upstream_of_the_solid(ball, out_box):
 def test_bad_direction_is_refused(ball, bad):
     with pytest.raises(ParameterError, match="direction"):
         sweep(ball, bad)
+
+
+@pytest.mark.parametrize("d", DIRECTIONS)
+def test_a_sweep_does_not_depend_on_its_box(ball, d):
+    """Any box's samples are those of a larger box's sweep, bit for bit (the flanges cut
+    their shadow from a sweep made around a previous plate)."""
+    big = sweep(ball, _unit(d), box=(np.array([-30, -25, -35]), (61, 57, 66)))
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        lo = rng.integers(0, 25, size=3)
+        shape = tuple(int(x) for x in rng.integers(3, 30, size=3))
+        small = sweep(ball, _unit(d), box=(big.offset + lo, shape))
+        cut = big.values[tuple(slice(int(a), int(a) + n) for a, n in zip(lo, shape, strict=True))]
+        assert small.values.tobytes() == cut.tobytes()

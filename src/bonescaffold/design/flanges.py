@@ -33,7 +33,7 @@ from ..errors import ParameterError
 from ..kernel import composite, fields
 from ..kernel.levelset import LevelSet, index_box, resize
 from ..kernel.volume_to_mesh import surface_points
-from .approach import Shadow
+from .approach import Shadow, _covers
 from .frame import rotate
 
 #: how far (mm) a loosely placed line may lie from the surface
@@ -120,6 +120,7 @@ class _Reads:
     solid_plate: np.ndarray  # the body on the plate's box (the touch test)
     solid_region: np.ndarray  # the body on the solid region's box
     shadow: tuple  # (weak references to the shadow grid and the bone, direction) or None
+    swept: LevelSet | None = None  # the shadow swept around the plate (past the ROI's grid)
 
     def same_shadow(self, shadow) -> bool:
         now = _shadow_id(shadow)
@@ -454,9 +455,9 @@ def build_flange(
     for p0, p1 in holes:
         hole = fields.cylinder(p0, p1, 0.5 * params.screw_diameter, plate.voxel, band=plate.band)
         plate = composite.difference(plate, hole)
-    shadow_in = shadow
+    shadow_in, swept = shadow, None
     if isinstance(shadow, Shadow):
-        shadow = shadow.on(plate.offset, plate.shape)
+        shadow, swept = _shadow_on_plate(shadow, plate, prev)
     if shadow is not None:
         plate = composite.difference(plate, shadow)
     if plate.is_empty:
@@ -472,9 +473,31 @@ def build_flange(
     region, region_box = _solid_region(params, proj, normals, plate, solid)
     reads = _Reads(
         params, sites, resize(solid, plate.offset, plate.shape).values,
-        _region_values(solid, region_box), _shadow_id(shadow_in),
+        _region_values(solid, region_box), _shadow_id(shadow_in), swept,
     )  # fmt: skip
     return Flange(plate, region, proj, normals, holes, reads)
+
+
+#: voxels added on every side of a plate's box when its shadow has to be swept (the ROI's
+#: grid does not cover it), so that the next build of this flange after a small edit (its
+#: width, its line nudged, the body under it) cuts its shadow from that sweep
+SWEEP_MARGIN = 12
+
+
+def _shadow_on_plate(shadow: Shadow, plate: LevelSet, prev: Flange | None):
+    """(the shadow on a box covering the plate's, the sweep made for it or reused, or None).
+
+    A sweep's samples do not depend on the box it is computed on (the lines sit on the
+    lattice), so a sweep around the previous plate serves any plate inside it."""
+    off, shape = plate.offset, plate.shape
+    if _covers(shadow.grid, off, shape):
+        return shadow.grid, None
+    r = prev.reads if prev is not None else None
+    if r is not None and r.swept is not None and r.same_shadow(shadow):
+        if _covers(r.swept, off, shape):
+            return r.swept, r.swept
+    swept = shadow.on(off - SWEEP_MARGIN, tuple(int(n) + 2 * SWEEP_MARGIN for n in shape))
+    return swept, swept
 
 
 def _region_values(solid: LevelSet, box) -> np.ndarray | None:

@@ -179,13 +179,13 @@ def _march(
                 f0[iu, iv] = c
         k = kb - o2
         if 0 <= k < m2:
-            # the output slice's voxels sit at one fractional offset from the lines
-            xs = o0 - a * kb - u0
-            ys = o1 - b * kb - v0
-            fx0 = int(np.floor(xs))
-            fy0 = int(np.floor(ys))
-            fx = xs - fx0
-            fy = ys - fy0
+            # the output slice's voxels sit at one fractional offset from the lines, taken from
+            # the slice alone so that a sample's value does not depend on the box
+            ta, tb = -a * kb, -b * kb
+            fa, fb = np.floor(ta), np.floor(tb)
+            fx, fy = ta - fa, tb - fb
+            fx0 = int(fa) + o0 - u0
+            fy0 = int(fb) + o1 - v0
             # the read-out where all four lines are far, in the same arithmetic
             acc_far = 0.0
             for di in range(2):
