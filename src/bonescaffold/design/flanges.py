@@ -465,16 +465,14 @@ def build_flange(
             f"flange at {np.round(params.line, 1).tolist()} is empty after trimming: the surface "
             "there faces away from the approach"
         )
-    if not _touches(plate, solid):
+    solid_plate = resize(solid, plate.offset, plate.shape).values  # the body on the plate's box
+    if not _meets(plate.values, solid_plate):
         raise ParameterError(
             f"flange at {np.round(params.line, 1).tolist()} does not touch scaffold body "
             f"{params.body!r}: start its line over the scaffold so the plate is fused to it"
         )
-    region, region_box = _solid_region(params, proj, normals, plate, solid)
-    reads = _Reads(
-        params, sites, resize(solid, plate.offset, plate.shape).values,
-        _region_values(solid, region_box), _shadow_id(shadow_in), swept,
-    )  # fmt: skip
+    region, solid_region = _solid_region(params, proj, normals, plate, solid)
+    reads = _Reads(params, sites, solid_plate, solid_region, _shadow_id(shadow_in), swept)
     return Flange(plate, region, proj, normals, holes, reads)
 
 
@@ -500,10 +498,6 @@ def _shadow_on_plate(shadow: Shadow, plate: LevelSet, prev: Flange | None):
     return swept, swept
 
 
-def _region_values(solid: LevelSet, box) -> np.ndarray | None:
-    return None if box is None else resize(solid, *box).values
-
-
 def _repeats(prev: Flange, params, proj, support: Support, solid, shadow, pad: int) -> bool:
     """Would building ``params`` again give ``prev``? (Same line feet, same reads.)"""
     r = prev.reads
@@ -519,17 +513,13 @@ def _repeats(prev: Flange, params, proj, support: Support, solid, shadow, pad: i
         return False
     if not np.array_equal(resize(solid, prev.plate.offset, prev.plate.shape).values, r.solid_plate):
         return False
-    region_box = _region_box(params, proj, prev.normals, solid)
-    return _same_optional(_region_values(solid, region_box), r.solid_region)
+    frame = _region_frame(params, proj, prev.normals)
+    now = None if frame is None else resize(solid, *_region_box(frame, solid)).values
+    return _same_optional(now, r.solid_region)
 
 
 def _same_optional(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
-
-
-def _touches(plate: LevelSet, solid: LevelSet) -> bool:
-    """True when the plate's inside samples meet the body's (shared or face-adjacent)."""
-    return bool(_meets(plate.values, resize(solid, plate.offset, plate.shape).values))
 
 
 @njit(cache=True)
@@ -571,26 +561,22 @@ def _screw_holes(params: FlangeParams, proj, normals) -> np.ndarray:
 
 
 def _solid_region(params: FlangeParams, proj, normals, plate: LevelSet, solid: LevelSet):
-    """(plate ∪ (solid ∩ oriented box under the plate), the index box of the body it read):
-    the part kept solid."""
+    """(plate ∪ (solid ∩ oriented box under the plate), the body's values it read): the part
+    kept solid."""
     frame = _region_frame(params, proj, normals)
     if frame is None:
         return plate, None
     centre, axes, half = frame
-    off, shape = _region_box(params, proj, normals, solid)
-    local = resize(solid, off, shape)
+    local = resize(solid, *_region_box(frame, solid))
     root = _in_oriented_box(
         local.values, local.offset, local.voxel, centre, axes, half, np.float32(local.band)
     )
     region = composite.union(plate, LevelSet(root, local.offset, local.voxel, local.band))
-    return region, (off, shape)
+    return region, local.values
 
 
-def _region_box(params: FlangeParams, proj, normals, solid: LevelSet):
-    """The index box (offset, shape) of the body the solid region reads, or None."""
-    frame = _region_frame(params, proj, normals)
-    if frame is None:
-        return None
+def _region_box(frame, solid: LevelSet):
+    """The index box (offset, shape) of the body the solid region reads."""
     centre, axes, half = frame
     reach = np.abs(axes).T @ half  # half-extents of the oriented box's axis-aligned bounds
     return index_box(centre - reach, centre + reach, solid.voxel, pad_mm=solid.band)
