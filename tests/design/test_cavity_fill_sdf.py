@@ -197,6 +197,29 @@ def test_convexity_uses_the_extended_bone_field(bone, cyl):
     assert np.max(np.abs(np.abs(b[far]) - ref[far])) <= gu[1] - gu[0]
 
 
+def test_guide_planes_keep_their_bone_field(bone, cyl, guides, monkeypatch):
+    """A convexity edit makes the guide planes' bone fields once, on the cached sections; the
+    next one only blends, and both give the envelope of fresh sections."""
+    base, frame, gu, gv = cf.compute_sections(bone, cyl, 12)
+    layers = cf.add_guide_planes(base, bone, cyl, frame, gu, gv, guides)
+    assert any(la.guide and la.bone_far is None for la in layers)  # a guide edit does not pay
+
+    def envelope(convexity):
+        cf.keep_bone_far(layers, gu, gv)
+        work = [replace(la, fill=None) for la in layers]
+        cf.apply_fill(work, gu, gv, frame, convexity, guides)
+        return cf.loft(work, frame, gu, gv, cyl, bone.voxel, bone.band).values
+
+    first = envelope(0.3)
+    assert all(la.bone_far is not None for la in layers)
+    fresh = cf.cavity_fill(bone, cyl, cf.CavityFillParams(n_layers=12, convexity=0.3), guides)
+    assert fresh.levelset.values.tobytes() == first.tobytes()
+    made = []
+    monkeypatch.setattr(cf, "bone_field", lambda *a: made.append(1))
+    again = envelope(0.3)
+    assert not made and again.tobytes() == first.tobytes()
+
+
 def _loft_reference(layers, frame, gu, gv, cyl, voxel, band):
     """The loft as a plain per-voxel formula (NumPy, no block skipping, no row caching)."""
     lo_mm, hi_mm = cyl.bounds()

@@ -636,7 +636,8 @@ def bone_field(layer: Layer, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
     ``bone_exact_mm`` of the surface, the 2-D distance to the section's contours beyond (where
     the sampled field is clamped). Only the convexity morph reads it. The base planes make it
     with their section (``Layer.bone_far``, ~2 ms a plane at 0.2 mm), so a convexity edit
-    only blends there; a guide edit, which re-makes the guide planes, does not pay for it."""
+    only blends there; a guide edit, which re-makes the guide planes, does not pay for it
+    (:func:`keep_bone_far` makes theirs once, on the first convexity that asks)."""
     b = layer.bone
     if layer.bone_curves:
         far = polyline_distance(gu, gv, layer.bone_curves, layer.bone_exact_mm + gu[1] - gu[0])
@@ -644,6 +645,17 @@ def bone_field(layer: Layer, gu: np.ndarray, gv: np.ndarray) -> np.ndarray:
     else:
         far = np.full(b.shape, _FAR)  # no section in this plane
     return np.where(np.abs(b) < layer.bone_exact_mm, b, far)
+
+
+def keep_bone_far(layers: list[Layer], gu: np.ndarray, gv: np.ndarray) -> None:
+    """Give every layer its :func:`bone_field` where it has none yet (the guide planes).
+
+    A memo on the layers themselves: ``bone_far`` is a function of the layer's own section,
+    so a cached list of sections filled in by one convexity edit serves the next one as if
+    it had been made with them."""
+    for la in layers:
+        if la.bone_far is None:
+            la.bone_far = bone_field(la, gu, gv)
 
 
 @njit(cache=True)

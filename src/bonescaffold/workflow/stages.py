@@ -113,7 +113,9 @@ def envelope_stage(p: dict, sections) -> LevelSet:
     layers, frame, gu, gv = sections
     cyl = Cylinder(**p["roi"])
     guides = cavity_fill.GuidedFillParams(**p["guided"])
-    layers = [replace(la, fill=None) for la in layers]  # never touch the cached sections
+    if p["convexity"] != 0.0:  # the guide planes' bone fields, kept on the cached sections
+        cavity_fill.keep_bone_far(layers, gu, gv)
+    layers = [replace(la, fill=None) for la in layers]  # never touch their fills
     cavity_fill.apply_fill(layers, gu, gv, frame, p["convexity"], guides)
     return cavity_fill.loft(layers, frame, gu, gv, cyl, p["voxel"], p["band"])
 
