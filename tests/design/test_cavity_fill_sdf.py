@@ -197,6 +197,43 @@ def test_convexity_uses_the_extended_bone_field(bone, cyl):
     assert np.max(np.abs(np.abs(b[far]) - ref[far])) <= gu[1] - gu[0]
 
 
+@pytest.mark.parametrize("kind", ["smooth", "noise", "plateaus"])
+def test_contours_are_skimages_closed_curves(kind):
+    """The marching-squares tracer finds the closed curves ``find_contours`` finds, with the
+    same points (up to where each starts and its direction), saddles included; the curves
+    that run off the grid are left out."""
+    from skimage import measure
+
+    rng = np.random.default_rng(3)
+    uu, vv = np.meshgrid(GRID, GRID, indexing="ij")
+    f = {
+        "smooth": np.sin(0.6 * uu) * np.cos(0.4 * vv) + 0.1,
+        "noise": rng.normal(size=(40, 50)),
+        "plateaus": np.round(4 * np.sin(0.6 * uu) * np.cos(0.4 * vv)) / 4,  # exact zeros
+    }[kind]
+
+    def key(curves):
+        return sorted(tuple(sorted(map(tuple, np.round(c, 9)))) for c in curves)
+
+    ref = [
+        c[:-1] for c in measure.find_contours(f, 0.0) if len(c) >= 4 and np.allclose(c[0], c[-1])
+    ]
+    got = [
+        (c - [GRID[0], GRID[0]]) / H
+        for c in cf._contours(f, GRID[: f.shape[0]], GRID[: f.shape[1]])
+    ]
+    assert len(ref) > (50 if kind == "noise" else 0)
+    if kind == "plateaus":  # find_contours joins curves where they share a point: same points
+        assert sorted(set(p for c in key(got) for p in c)) == sorted(
+            set(p for c in key(ref) for p in c)
+        )
+        assert all(len(np.unique(c, axis=0)) == len(c) for c in got)  # no repeated point
+    else:
+        assert key(got) == key(ref)
+    open_curves = [c for c in measure.find_contours(f, 0.0) if not np.allclose(c[0], c[-1])]
+    assert kind == "plateaus" or open_curves  # curves off the grid exist and are dropped
+
+
 def test_guide_planes_keep_their_bone_field(bone, cyl, guides, monkeypatch):
     """A convexity edit makes the guide planes' bone fields once, on the cached sections; the
     next one only blends, and both give the envelope of fresh sections."""

@@ -32,7 +32,6 @@ import numpy as np
 from numba import njit, prange
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.spatial import ConvexHull, QhullError
-from skimage import measure as skmeasure
 
 from ..errors import ParameterError
 from ..kernel.levelset import DTYPE, LevelSet, check_grid_memory, index_box
@@ -512,14 +511,129 @@ def _convex_hull(points: np.ndarray) -> np.ndarray:
 
 
 def _contours(field2d: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> list[np.ndarray]:
-    """Closed zero-level curves of a 2-D field as (k, 2) arrays in (u, v) mm."""
+    """Closed zero-level curves of a 2-D field as (k, 2) arrays in (u, v) mm (marching
+    squares, :func:`_trace_loops`); curves that run off the grid are left out."""
     h = gu[1] - gu[0]
+    pts, starts = _trace_loops(np.ascontiguousarray(field2d, dtype=np.float64))
     out = []
-    for c in skmeasure.find_contours(field2d, 0.0):
-        if len(c) < 4 or not np.allclose(c[0], c[-1]):
-            continue
-        out.append(np.stack([gu[0] + c[:-1, 0] * h, gv[0] + c[:-1, 1] * h], axis=1))
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        if b - a >= 3:
+            c = pts[a:b]
+            out.append(np.stack([gu[0] + c[:, 0] * h, gv[0] + c[:, 1] * h], axis=1))
     return out
+
+
+@njit(cache=True)
+def _trace_loops(f):  # pragma: no cover - jitted
+    """Marching squares at level 0: the closed curves as (points in index coordinates,
+    CSR starts), in the order their first crossing is met scanning the edges.
+
+    "Above" is ``f > 0``. A crossing lies on a lattice edge, linearly interpolated (the same
+    points as ``skimage.measure.find_contours``). Walking a cell's boundary counter-clockwise
+    (i right, j up), each segment runs from a crossing where the walk leaves the above set to
+    the next one where it enters it (above on the segment's left), so every crossing has one
+    segment out and, in the neighbouring cell, one in. A saddle cell joins its below corners
+    (the inside of a fill or a section is 8-connected, as ``find_contours``'s default has
+    it). Curves that reach the grid's edge stay open and are dropped. A sample exactly on
+    the level is one point of its curve, however many of its edges cross there.
+    """
+    n0, n1 = f.shape
+    above = np.empty((n0, n1), np.bool_)
+    n = 0  # crossings: edges whose ends differ
+    for i in range(n0):
+        for j in range(n1):
+            above[i, j] = f[i, j] > 0.0
+            if j > 0 and above[i, j] != above[i, j - 1]:
+                n += 1
+            if i > 0 and above[i, j] != above[i - 1, j]:
+                n += 1
+    # crossing ids, given as the cells are met, of the edges along i (at (i, j): f[i, j]–
+    # f[i + 1, j]) and along j
+    ei = np.full((n0, n1), -1, np.int32)
+    ej = np.full((n0, n1), -1, np.int32)
+    pts = np.empty((n, 2))
+    nxt = np.full(n, -1, np.int64)
+    e = np.empty(4, np.int64)
+    leave = np.empty(4, np.bool_)
+    m_pts = 0
+    for i in range(n0 - 1):
+        for j in range(n1 - 1):
+            # corners counter-clockwise: (i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)
+            c0, c1 = above[i, j], above[i + 1, j]
+            c2, c3 = above[i + 1, j + 1], above[i, j + 1]
+            if c0 == c1 and c1 == c2 and c2 == c3:
+                continue
+            leave[0], leave[1], leave[2], leave[3] = c0, c1, c2, c3  # from an above corner
+            m = 0
+            for k in range(4):
+                e[k] = -1
+                if leave[k] == leave[(k + 1) % 4]:
+                    continue
+                m += 1
+                # the edge's lattice origin and axis
+                if k == 0:
+                    a0, b0, along_i = i, j, True
+                elif k == 1:
+                    a0, b0, along_i = i + 1, j, False
+                elif k == 2:
+                    a0, b0, along_i = i, j + 1, True
+                else:
+                    a0, b0, along_i = i, j, False
+                ids = ei if along_i else ej
+                if ids[a0, b0] < 0:
+                    ids[a0, b0] = m_pts
+                    v = f[a0, b0]
+                    if along_i:
+                        pts[m_pts, 0] = a0 + (0.0 - v) / (f[a0 + 1, b0] - v)
+                        pts[m_pts, 1] = b0
+                    else:
+                        pts[m_pts, 0] = a0
+                        pts[m_pts, 1] = b0 + (0.0 - v) / (f[a0, b0 + 1] - v)
+                    m_pts += 1
+                e[k] = ids[a0, b0]
+            if m == 2:
+                a = b = -1
+                for k in range(4):
+                    if e[k] >= 0:
+                        if leave[k]:
+                            a = e[k]
+                        else:
+                            b = e[k]
+                nxt[a] = b
+            else:  # a saddle: the below corners are joined, each above corner cut off
+                s = 0 if c0 else 1  # the walk leaves the above set on edges s and s + 2
+                nxt[e[s]] = e[(s + 3) % 4]
+                nxt[e[s + 2]] = e[s + 1]
+    n = m_pts
+    out = np.empty((n, 2))
+    starts = np.zeros(n + 1, np.int64)
+    seen = np.zeros(n, np.bool_)
+    m = 0
+    q = 0
+    for p0 in range(n):
+        if seen[p0]:
+            continue
+        # walk forward; keep the loop only if it closes
+        p = p0
+        k = q
+        closed = False
+        while p >= 0 and not seen[p]:
+            seen[p] = True
+            # (a corner exactly on the level is the crossing of all its edges: once is enough)
+            if k == q or out[k - 1, 0] != pts[p, 0] or out[k - 1, 1] != pts[p, 1]:
+                out[k, 0], out[k, 1] = pts[p, 0], pts[p, 1]
+                k += 1
+            p = nxt[p]
+            if p == p0:
+                closed = True
+                break
+        if closed:
+            if k - q > 1 and out[k - 1, 0] == out[q, 0] and out[k - 1, 1] == out[q, 1]:
+                k -= 1
+            q = k
+            m += 1
+            starts[m] = q
+    return out[:q], starts[: m + 1]
 
 
 def _resample_closed(curve: np.ndarray, n: int) -> np.ndarray:
