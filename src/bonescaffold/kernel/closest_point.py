@@ -572,8 +572,12 @@ def _slab(s, mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf):  # pragma: 
 
 @njit(cache=True, parallel=True)
 def _transform(mesh, bounds, sptr, sfaces, box_lo, shape, B, d2):  # pragma: no cover - jitted
-    """All slabs in parallel, each with its own scratch arrays."""
+    """All slabs in parallel, each with its own scratch arrays; each first sets its part of
+    ``d2`` (uninitialised) to the band² (the slabs are contiguous runs of ``d2``)."""
     for s in prange(len(bounds) - 1):
+        d2[bounds[s] * shape[1] * shape[2] : bounds[s + 1] * shape[1] * shape[2]] = np.float32(
+            B * B
+        )
         n = _MAX_CUTS
         buf = _Scratch(
             np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.empty(7),
@@ -617,8 +621,10 @@ def band_distance(
     V = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64) / float(voxel))
     F = np.ascontiguousarray(faces, dtype=np.int64)
     B = float(band) / float(voxel)
-    d2 = np.full(int(np.prod(shape)), B * B, dtype=np.float32)
-    if len(F):
+    if not len(F):
+        d2 = np.full(int(np.prod(shape)), B * B, dtype=np.float32)
+    else:
+        d2 = np.empty(int(np.prod(shape)), dtype=np.float32)  # set by the slabs
         box_lo = np.asarray(offset, dtype=np.int64).reshape(3)
         N, M, flat = _face_frames(V, F)
         vptr, vfaces = _vertex_faces(F, len(V))
