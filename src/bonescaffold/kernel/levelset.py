@@ -14,6 +14,7 @@ Conventions (every function in bonescaffold relies on them):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,7 +137,12 @@ class LevelSet:
     ) -> LevelSet:
         """A level set that is all background (+band: outside everywhere)."""
         check_grid_memory(shape)
-        return cls(np.full(shape, band, dtype=DTYPE), offset, voxel, band)
+        shape = tuple(int(x) for x in shape)
+        if math.prod(shape) < _PARALLEL_FILL:
+            return cls(np.full(shape, band, dtype=DTYPE), offset, voxel, band)
+        values = np.empty(shape, dtype=DTYPE)
+        _fill(values, DTYPE(band))
+        return cls(values, offset, voxel, band)
 
     @classmethod
     def around(
@@ -239,6 +245,17 @@ def overlap_slices(
     sa = tuple(slice(int(l - o), int(h - o)) for l, h, o in zip(lo, hi, a.offset, strict=True))
     sb = tuple(slice(int(l - o), int(h - o)) for l, h, o in zip(lo, hi, b.offset, strict=True))
     return sa, sb  # type: ignore[return-value]
+
+
+#: grids of at least this many samples are filled by all threads (below, one is faster)
+_PARALLEL_FILL = 2_000_000
+
+
+@njit(cache=True, parallel=True)
+def _fill(out, value):  # pragma: no cover - jitted
+    """out[...] = value, the x-planes in parallel (``np.full`` fills on one thread)."""
+    for i in prange(out.shape[0]):
+        out[i] = value
 
 
 @njit(cache=True, parallel=True)
