@@ -12,7 +12,9 @@ printed: single timings on a virtual machine swing by ±30 % with the cost of pa
 ``--one-body`` runs the single-approach recipe (the geometry issue's demo) instead of the
 two-body one. Before the edits the workflow is warmed up for a session
 (:meth:`Workflow.warm_up`: the memory the result cache may grow by is mapped once, so edits do
-not pay for first-touch page faults); ``--no-warm-up`` skips that, for comparison.
+not pay for first-touch page faults); ``--no-warm-up`` skips that, for comparison. The
+machine check of ``machine.py`` (how much the two CPUs slow each other down) is printed from
+before and after the runs.
 
     .venv/bin/python benchmarks/bench_workflow.py [--voxels 0.4 0.3 0.2] [--no-porous]
         [--reps 3] [--one-body] [--no-warm-up]
@@ -147,6 +149,9 @@ def main() -> None:
         res = one(args.one, not args.no_porous, args.reps, not args.one_body, not args.no_warm_up)
         print(json.dumps(res))
         return
+    from machine import cpu_check, describe
+
+    before = cpu_check()
     results = {}
     for h in args.voxels:
         cmd = [sys.executable, __file__, "--one", str(h), "--reps", str(args.reps)]
@@ -202,6 +207,7 @@ def main() -> None:
     for st in order:
         cells = " | ".join(f"{e[3][st]:.3f}" if st in e[3] else "" for e in edits.values())
         print(f"| {st} | {cells} |")
+    print(f"\nbefore: {describe(before)}\nafter:  {describe(cpu_check())}")
 
 
 if __name__ == "__main__":
