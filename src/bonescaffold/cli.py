@@ -229,6 +229,55 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out), voxel=args.voxel, quiet=args.quiet)
 
 
+def cmd_app(args: argparse.Namespace) -> int:
+    import signal
+    import webbrowser
+
+    from .app.server import StudioApp
+    from .app.studio import Studio
+
+    workdir = args.workdir
+    name = None
+    if args.input is not None:
+        src = args.input.resolve()
+        if not src.exists():
+            raise BonescaffoldError("no such file or folder", args.input)
+        workdir = workdir or src.parent
+        try:
+            name = src.relative_to(Path(workdir).resolve()).as_posix()
+        except ValueError:
+            raise BonescaffoldError(
+                f"not inside the working folder {Path(workdir).resolve()}: give --workdir a "
+                "folder that holds it",
+                args.input,
+            ) from None
+    workdir = Path(workdir or Path.cwd()).resolve()
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(
+            f"bonescaffold: warning: --host {args.host} serves the studio (and the files of "
+            f"{workdir}) to every machine that can reach this one; it has no login",
+            file=sys.stderr,
+        )
+    studio = Studio.open(workdir, name, label=args.label, draft_voxel=args.draft_voxel)
+    app = StudioApp(studio, host=args.host, port=args.port)
+
+    def stop(signum, frame):  # SIGTERM ends the app as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    print(f"bonescaffold studio: {app.url}  (working folder {workdir}; Ctrl-C stops)", flush=True)
+    if args.open:
+        webbrowser.open(app.url)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        print("bonescaffold studio: stopped", file=sys.stderr, flush=True)
+    finally:
+        app.stop()
+    return 0
+
+
 # parser ------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -302,6 +351,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, default=Path("demo_out"))
     s.add_argument("--voxel", type=_positive_float, default=None, help="voxel size (mm)")
     s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("app", help="the design studio: a local web page over one warm workflow")
+    s.add_argument(
+        "input",
+        type=Path,
+        nargs="?",
+        help="a recipe (.toml), bone mesh, label volume or DICOM folder (default: the phantom)",
+    )
+    s.add_argument("--port", type=int, default=8080)
+    s.add_argument("--host", default="127.0.0.1", help="0.0.0.0 serves other machines too")
+    s.add_argument("--open", action="store_true", help="open the page in a browser")
+    s.add_argument(
+        "--workdir", type=Path, default=None,
+        help="the only folder the page may read and write (default: the input's folder)",
+    )  # fmt: skip
+    s.add_argument("--label", type=int, default=None, help="the bone's label in a label volume")
+    s.add_argument(
+        "--draft-voxel", type=_positive_float, default=0.4,
+        help="voxel (mm) of the preview while a control moves",
+    )  # fmt: skip
+    s.set_defaults(func=cmd_app)
     return p
 
 

@@ -13,6 +13,7 @@ class BonescaffoldError(Exception):
     ) -> None:
         self.path = None if path is None else Path(path)
         self.key = key  # the parameter to change, relative to the step's recipe table
+        self.full_key = key  # the same key from the recipe's root (set by :meth:`in_stage`)
         self.where: str | None = None  # set by :meth:`in_stage`
         self.text = " ".join(str(message).split())  # one line, always
         super().__init__(f"{self.path}: {self.text}" if self.path is not None else self.text)
@@ -29,6 +30,7 @@ class BonescaffoldError(Exception):
         out = type(self).__new__(type(self))
         BonescaffoldError.__init__(out, head + self.text, self.path, key=self.key)
         out.where = where
+        out.full_key = full or None
         return out
 
 

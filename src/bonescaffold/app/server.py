@@ -1,0 +1,1145 @@
+"""The design studio's page: viser panels and a 3-D scene bound to a :class:`Studio`.
+
+Every control is bound to one recipe key. Moving a control edits the recipe (validated at
+once; a refused value is shown next to the control and changes nothing) and queues a
+computation on the one engine worker, latest wins: while a slider moves, at the draft voxel;
+once it has rested for ``settle_s``, at the recipe's voxel. The last good result stays drawn
+until a new one is complete. Clicks on the scene arrive as rays and are intersected with the
+full-resolution bone here (:mod:`bonescaffold.app.picking`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import BonescaffoldError
+from ..porous.api import ARCHITECTURES, TPMS
+from .edits import without_body_b
+from .studio import Preview, Studio, Superseded
+from .workdir import list_inputs, save_upload
+from .worker import LatestWins
+
+BONE_RGB = (232, 222, 200)
+BODY_RGB = {"a": (66, 135, 245), "b": (245, 146, 56)}
+POROUS_RGB = {"a": (36, 96, 200), "b": (214, 110, 30)}
+COLLIDE_RGB = (230, 30, 30)
+SOLID = "none (solid)"
+#: starting sizes when an architecture is chosen in the page (mm): the paper's ranges
+NEW_POROUS = {
+    "voronoi": {"strut_diameter": 1.0, "n_random": 600, "n_surface": 600},
+    "lattice": {"cell_size": 4.0, "strut_diameter": 1.0},
+    "tpms": {"cell_size": 6.0, "thickness": 1.0},
+}
+#: recipe tables a refusal is shown under (longest prefix wins)
+GROUPS = (
+    "input",
+    "roi",
+    "cavity",
+    "guided",
+    "approach",
+    "split",
+    "flange",
+    "clearance_mm",
+    "voxel",
+    "porous",
+    "export",
+    "evaluation",
+)
+
+
+@dataclass
+class Binding:
+    """A control bound to a recipe key: ``read(recipe)`` gives the control's value,
+    ``write(value)`` the recipe value (identity by default)."""
+
+    handle: Any
+    key: Callable[[], str | None]
+    read: Callable[[Any], Any]
+    write: Callable[[Any], Any] = lambda v: v
+    dragging: bool = False  # a slider: its values come while it moves
+
+
+class StudioApp:
+    """The studio served on ``host:port`` (127.0.0.1 by default)."""
+
+    def __init__(
+        self, studio: Studio, *, host: str = "127.0.0.1", port: int = 8080, settle_s: float = 0.35
+    ) -> None:
+        import viser
+
+        self.studio = studio
+        self.settle_s = settle_s
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.server.scene.set_up_direction("+z")
+        self.worker = LatestWins(on_error=self._job_failed)
+        self._lock = threading.RLock()  # the studio's recipe/history between GUI threads
+        self._timer: threading.Timer | None = None
+        self._bindings: list[Binding] = []
+        self._nodes: dict[str, Any] = {}
+        self._play: threading.Thread | None = None
+        self.last_drawn: float = 0.0  # time.time() when the last meshes were sent
+        self.events: list[tuple[float, str]] = []  # (time, what) for benchmarks and tests
+        self._build_gui()
+        self._draw_bone()
+        self._draw_guides()
+        self.server.scene.on_click()(self._on_click)
+        self.server.on_client_connect(self._on_connect)
+        self._sync_controls()
+        self.recompute(draft=False)
+
+    # lifecycle -----------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self.worker.stop()
+        self.server.stop()
+
+    # GUI -----------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        r = self.studio.recipe
+        self.status = gui.add_markdown("starting …")
+        with gui.add_folder("Edit", expand_by_default=True):
+            self.undo_btn = gui.add_button("Undo", icon=None)
+            self.redo_btn = gui.add_button("Redo")
+            self.undo_btn.on_click(lambda e: self._undo_redo(self.studio.undo, e))
+            self.redo_btn.on_click(lambda e: self._undo_redo(self.studio.redo, e))
+            self.history_md = gui.add_markdown("")
+        tabs = gui.add_tab_group()
+        self.refusal_md: dict[str, Any] = {}
+        with tabs.add_tab("Design"):
+            self.tool = gui.add_button_group(
+                "Place", ("ROI axis", "Guide point", "Flange line", "Off")
+            )
+            self.tool.on_click(self._on_tool)
+            self.prompt = gui.add_markdown(self.studio.placement.prompt())
+            with gui.add_folder("ROI"):
+                self._slider("roi.radius", "radius (mm)", 2.0, 80.0, 0.5, lambda r: r.roi.radius)
+                b0 = gui.add_button("Move end p0 (next click)")
+                b1 = gui.add_button("Move end p1 (next click)")
+                b0.on_click(lambda e: self._set_tool("roi_p0"))
+                b1.on_click(lambda e: self._set_tool("roi_p1"))
+                self._refusal_slot("roi")
+            with gui.add_folder("Cavity fill"):
+                self._slider("cavity.n_layers", "layers", 2, 120, 1, lambda r: r.cavity.n_layers)
+                self._slider(
+                    "cavity.convexity", "convexity", 0.0, 1.0, 0.05, lambda r: r.cavity.convexity
+                )
+                self._refusal_slot("cavity")
+            with gui.add_folder("Guide curves"):
+                self.curve_sel = gui.add_dropdown("curve", self._curve_options(r))
+                self.curve_sel.on_update(lambda e: self._on_curve_sel())
+                self._slider(
+                    "guided.n_affected", "reach (vertices)", 0, 60, 1, lambda r: r.guided.n_affected
+                )
+                self.point_sel = gui.add_number("point", 0, min=0, step=1)
+                mv = gui.add_button("Move point (next click)")
+                mv.on_click(lambda e: self._move_guide_point())
+                dl = gui.add_button("Delete last point")
+                dl.on_click(lambda e: self._delete_guide(last_point=True))
+                dc = gui.add_button("Delete curve")
+                dc.on_click(lambda e: self._delete_guide(last_point=False))
+                self._refusal_slot("guided")
+            with gui.add_folder("Approaches"):
+                for i, b in enumerate(("a", "b")):
+                    self._slider(
+                        f"approach.{i}.angle_deg",
+                        f"{b}: angle (°)",
+                        0.0,
+                        360.0,
+                        1.0,
+                        lambda r, i=i: r.approach[i].angle_deg if i < len(r.approach) else 0.0,
+                    )
+                    self._slider(
+                        f"approach.{i}.elevation_deg",
+                        f"{b}: elevation (°)",
+                        -89.0,
+                        89.0,
+                        1.0,
+                        lambda r, i=i: r.approach[i].elevation_deg if i < len(r.approach) else 0.0,
+                    )
+                self.two = gui.add_checkbox("second approach (body b)", len(r.approach) == 2)
+                self.two.on_update(self._on_two_bodies)
+                self._refusal_slot("approach")
+            with gui.add_folder("Split plane"):
+                self._slider(
+                    "split.offset_mm", "offset (mm)", -30.0, 30.0, 0.5, lambda r: r.split.offset_mm
+                )
+                self._slider(
+                    "split.rotation_deg",
+                    "rotation (°)",
+                    -180.0,
+                    180.0,
+                    1.0,
+                    lambda r: r.split.rotation_deg,
+                )
+                self._slider(
+                    "split.tilt_deg", "tilt (°)", -80.0, 80.0, 1.0, lambda r: r.split.tilt_deg
+                )
+                self._refusal_slot("split")
+            with gui.add_folder("Flanges"):
+                self.flange_sel = gui.add_dropdown("flange", self._flange_options(r))
+                self.flange_sel.on_update(lambda e: self._sync_controls())
+                self.flange_body = gui.add_dropdown("new flange's body", ("a", "b"))
+                fl = self._flange_key
+                self._slider(fl("width"), "width (mm)", 1.0, 30.0, 0.5, self._flange_read("width"))
+                self._slider(
+                    fl("thickness"), "thickness (mm)", 0.4, 6.0, 0.1, self._flange_read("thickness")
+                )
+                self._slider(fl("root"), "root (mm)", 0.0, 10.0, 0.5, self._flange_read("root"))
+                self._number(
+                    fl("screw_holes"), "screw holes", 0, 20, 1, self._flange_read("screw_holes")
+                )
+                self._slider(
+                    fl("screw_diameter"),
+                    "screw Ø (mm)",
+                    1.0,
+                    8.0,
+                    0.1,
+                    self._flange_read("screw_diameter"),
+                )
+                for j in range(4):
+                    self._slider(
+                        self._profile_key(j),
+                        f"profile {j}",
+                        0.1,
+                        3.0,
+                        0.05,
+                        self._profile_read(j),
+                        write=self._profile_write(j),
+                    )
+                df = gui.add_button("Delete flange")
+                df.on_click(lambda e: self._delete_flange())
+                self._refusal_slot("flange")
+            with gui.add_folder("Finish"):
+                self._slider(
+                    "clearance_mm", "clearance (mm)", -2.0, 0.0, 0.05, lambda r: r.clearance_mm
+                )
+                self._slider("voxel", "voxel (mm)", 0.1, 1.0, 0.05, lambda r: r.voxel)
+                self._refusal_slot("clearance_mm")
+                self._refusal_slot("voxel")
+        with tabs.add_tab("Porous"):
+            self.porous_body = gui.add_dropdown("body", ("a", "b"))
+            self.porous_body.on_update(lambda e: self._sync_controls())
+            self.arch = gui.add_dropdown("architecture", (SOLID, *ARCHITECTURES))
+            self.arch.on_update(self._on_architecture)
+            pk = self._porous_key
+            self._slider(
+                pk("cell_size"),
+                "cell size (mm)",
+                1.0,
+                15.0,
+                0.25,
+                self._porous_read("cell_size", 4.0),
+            )
+            self._slider(
+                pk("size"), "strut / wall (mm)", 0.2, 5.0, 0.05, self._porous_read("size", 1.0)
+            )
+            self._slider(
+                pk("porosity"),
+                "porosity target",
+                0.05,
+                0.95,
+                0.01,
+                self._porous_read("porosity", 0.7),
+            )
+            self.use_target = gui.add_checkbox("solve the size for the porosity target", False)
+            self.use_target.on_update(self._on_target_toggle)
+            self._number(
+                pk("n_random"), "seeds inside", 0, 20000, 50, self._porous_read("n_random", 600)
+            )
+            self._number(
+                pk("n_surface"),
+                "seeds on the surface",
+                0,
+                20000,
+                50,
+                self._porous_read("n_surface", 600),
+            )
+            self._number(pk("seed"), "random seed", 0, 10**6, 1, self._porous_read("seed", 0))
+            self.graded = gui.add_checkbox("grade the size with distance to the bone", False)
+            self.graded.on_update(self._on_grading_toggle)
+            gk = self._grading_key
+            self._slider(
+                gk("at_bone"),
+                "at the bone (mm)",
+                0.2,
+                5.0,
+                0.05,
+                self._grading_read("at_bone", 1.2),
+            )
+            self._slider(gk("far"), "far (mm)", 0.2, 5.0, 0.05, self._grading_read("far", 0.8))
+            self._slider(
+                gk("distance"), "over (mm)", 1.0, 40.0, 0.5, self._grading_read("distance", 10.0)
+            )
+            self._refusal_slot("porous")
+        with tabs.add_tab("View"):
+            self.show_bone = gui.add_checkbox("bone", True)
+            self.translucent = gui.add_checkbox("bone translucent", False)
+            self.show_solid = gui.add_checkbox("solid bodies", True)
+            self.show_porous = gui.add_checkbox("porous bodies", True)
+            for h in (self.show_bone, self.translucent, self.show_solid, self.show_porous):
+                h.on_update(lambda e: self._redraw_views())
+            self.clip_on = gui.add_checkbox("cross-section", False)
+            self.clip_axis = gui.add_dropdown("section normal", ("x", "y", "z"), initial_value="y")
+            self.clip_at = gui.add_slider("section at (%)", 0.0, 100.0, 1.0, 50.0)
+            for h in (self.clip_on, self.clip_axis, self.clip_at):
+                h.on_update(lambda e: self._redraw_views())
+            with gui.add_folder("Virtual insertion"):
+                self.travel = gui.add_slider("insertion (%)", 0.0, 100.0, 1.0, 100.0)
+                self.travel.on_update(lambda e: self._draw_insertion())
+                play = gui.add_button("Play insertion")
+                play.on_click(lambda e: self._play_insertion())
+                self.insertion_md = gui.add_markdown("")
+                self.insertion_plot = None
+        with tabs.add_tab("Results"):
+            self.results_md = gui.add_markdown("computing …")
+            self.hist_plot = None
+            self.out_name = gui.add_text("output folder", "studio_out")
+            ex = gui.add_button("Write outputs")
+            ex.on_click(lambda e: self._export())
+            self.export_md = gui.add_markdown("")
+            self._refusal_slot("export")
+            self._refusal_slot("evaluation")
+        with tabs.add_tab("Case"):
+            self.entries = gui.add_dropdown("open", self._entry_options())
+            self.label_no = gui.add_number("label (volumes)", 0, min=0, step=1)
+            op = gui.add_button("Open")
+            op.on_click(lambda e: self._open_entry())
+            up = gui.add_upload_button("Upload a bone or recipe")
+            up.on_upload(self._on_upload)
+            self.recipe_name = gui.add_text("recipe file", "design.toml")
+            sv = gui.add_button("Save recipe")
+            sv.on_click(lambda e: self._save())
+            self.case_md = gui.add_markdown(f"working folder: `{self.studio.workdir}`")
+            self._refusal_slot("input")
+
+    # control helpers ---------------------------------------------------------------------
+    def _slider(self, key, label, lo, hi, step, read, write=lambda v: v) -> Any:
+        h = self.server.gui.add_slider(
+            label, lo, hi, step, _clamp(read(self.studio.recipe), lo, hi)
+        )
+        self._bind(h, key, read, write, dragging=True)
+        return h
+
+    def _number(self, key, label, lo, hi, step, read) -> Any:
+        h = self.server.gui.add_number(
+            label, int(read(self.studio.recipe)), min=lo, max=hi, step=step
+        )
+        self._bind(h, key, read, lambda v: int(v), dragging=False)
+        return h
+
+    def _bind(self, handle, key, read, write, *, dragging: bool) -> None:
+        keyf = key if callable(key) else (lambda k=key: k)
+        b = Binding(handle, keyf, read, write, dragging)
+        self._bindings.append(b)
+        handle.on_update(lambda e, b=b: self._on_control(e, b))
+
+    def _refusal_slot(self, group: str) -> None:
+        self.refusal_md[group] = self.server.gui.add_markdown("")
+
+    def _flange_index(self) -> int | None:
+        v = self.flange_sel.value
+        return int(v.split()[1]) if v.startswith("flange ") else None
+
+    def _flange_key(self, name: str) -> Callable[[], str | None]:
+        return lambda: (
+            None if self._flange_index() is None else f"flange.{self._flange_index()}.{name}"
+        )
+
+    def _flange_read(self, name: str) -> Callable:
+        from ..design.flanges import FlangeParams
+
+        default = FlangeParams.model_fields[name].default
+
+        def read(r):
+            i = self._flange_index() if hasattr(self, "flange_sel") else None
+            return getattr(r.flange[i], name) if i is not None and i < len(r.flange) else default
+
+        return read
+
+    def _profile_key(self, j: int) -> Callable[[], str | None]:
+        return self._flange_key("profile")
+
+    def _profile_read(self, j: int) -> Callable:
+        prof = self._flange_read("profile")
+        return lambda r: prof(r)[j]
+
+    def _profile_write(self, j: int) -> Callable:
+        def write(v):
+            i = self._flange_index()
+            cur = list(self.studio.recipe.flange[i].profile)
+            cur[j] = float(v)
+            return cur
+
+        return write
+
+    def _porous_key(self, name: str) -> Callable[[], str | None]:
+        def key():
+            b = self.porous_body.value
+            p = self.studio.recipe.porous.get(b)
+            if p is None:
+                return None
+            if name == "size":
+                return (
+                    None
+                    if p.grading is not None or p.porosity is not None
+                    else f"porous.{b}.{p.size_name}"
+                )
+            if name == "porosity":
+                return f"porous.{b}.porosity" if p.porosity is not None else None
+            if name in ("n_random", "n_surface", "seed") and p.architecture != "voronoi":
+                return None
+            if name == "cell_size" and p.architecture == "voronoi":
+                return None
+            return f"porous.{b}.{name}"
+
+        return key
+
+    def _porous_read(self, name: str, default) -> Callable:
+        def read(r):
+            b = self.porous_body.value if hasattr(self, "porous_body") else "a"
+            p = r.porous.get(b)
+            if p is None:
+                return default
+            v = getattr(p, p.size_name) if name == "size" else getattr(p, name)
+            return default if v is None else v
+
+        return read
+
+    def _grading_key(self, name: str) -> Callable[[], str | None]:
+        def key():
+            b = self.porous_body.value
+            p = self.studio.recipe.porous.get(b)
+            return None if p is None or p.grading is None else f"porous.{b}.grading.{name}"
+
+        return key
+
+    def _grading_read(self, name: str, default) -> Callable:
+        def read(r):
+            b = self.porous_body.value if hasattr(self, "porous_body") else "a"
+            p = r.porous.get(b)
+            return default if p is None or p.grading is None else getattr(p.grading, name)
+
+        return read
+
+    def _curve_options(self, r) -> tuple[str, ...]:
+        return (*(f"curve {i}" for i in range(len(r.guided.curves))), "new curve")
+
+    def _flange_options(self, r) -> tuple[str, ...]:
+        return tuple(f"flange {i} (body {f.body})" for i, f in enumerate(r.flange)) or (
+            "no flange",
+        )
+
+    def _entry_options(self) -> tuple[str, ...]:
+        return ("phantom", *(f"{name}" for name, _ in list_inputs(self.studio.workdir)))
+
+    # events ------------------------------------------------------------------------------
+    def _on_control(self, event, b: Binding) -> None:
+        if event.client is None:  # set by the app itself (undo, a new selection)
+            return
+        key = b.key()
+        if key is None:  # the control does not apply to the current selection
+            self._sync_controls()
+            return
+        self.edit(key, b.write(b.handle.value), dragging=b.dragging)
+
+    def edit(self, key: str, value, *, dragging: bool = False, label: str | None = None) -> bool:
+        """Apply one edit from the page; False (and the refusal shown) when it is refused."""
+        with self._lock:
+            try:
+                self.studio.edit(key, value, label, dragging=dragging)
+            except BonescaffoldError as err:
+                self._show_refusal(key, str(err))
+                self._sync_controls()
+                return False
+        self._show_refusal(None, "")
+        self._after_edit(dragging)
+        return True
+
+    def _after_edit(self, dragging: bool) -> None:
+        self._sync_history()
+        if dragging:
+            self.recompute(draft=True)
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = threading.Timer(self.settle_s, self._settled)
+            self._timer.daemon = True
+            self._timer.start()
+        else:
+            self.recompute(draft=False)
+
+    def _settled(self) -> None:
+        with self._lock:
+            self.studio.end_gesture()
+        self.recompute(draft=False)
+
+    def _undo_redo(self, fn, event) -> None:
+        with self._lock:
+            if fn() is None:
+                return
+        self._sync_controls()
+        self._draw_guides()
+        self._after_edit(False)
+
+    def _on_tool(self, event) -> None:
+        names = {"ROI axis": "roi", "Guide point": "guide", "Flange line": "flange", "Off": "none"}
+        self._set_tool(names[self.tool.value])
+
+    def _set_tool(self, tool: str) -> None:
+        with self._lock:
+            p = self.studio.placement
+            p.tool, p.pending, p.move = tool, [], None
+            if tool == "flange":
+                p.flange = None  # a new flange; "Move" of a line is its re-placement
+                p.body = self.flange_body.value
+            if tool == "guide":
+                p.curve = self._curve_index()
+        self.prompt.content = self.studio.placement.prompt()
+
+    def _curve_index(self) -> int:
+        v = self.curve_sel.value
+        return (
+            int(v.split()[1]) if v.startswith("curve ") else len(self.studio.recipe.guided.curves)
+        )
+
+    def _on_curve_sel(self) -> None:
+        self.studio.placement.curve = self._curve_index()
+        self.prompt.content = self.studio.placement.prompt()
+
+    def _move_guide_point(self) -> None:
+        i = self._curve_index()
+        curves = self.studio.recipe.guided.curves
+        k = int(self.point_sel.value)
+        if i >= len(curves) or not 0 <= k < len(curves[i]):
+            self._show_refusal("guided", f"guide curve {i} has no point {k}")
+            return
+        self._set_tool("guide")
+        self.studio.placement.move = k
+        self.prompt.content = self.studio.placement.prompt()
+
+    def _delete_guide(self, *, last_point: bool) -> None:
+        i = self._curve_index()
+        curves = self.studio.recipe.guided.curves
+        if i >= len(curves):
+            return
+        if last_point and len(curves[i]) > 2:
+            self.edit(
+                f"guided.curves.{i}",
+                [list(p) for p in curves[i][:-1]],
+                label=f"guide curve {i}: last point deleted",
+            )
+        else:
+            self.edit(f"guided.curves.{i}", None, label=f"guide curve {i} deleted")
+        self._sync_controls()
+        self._draw_guides()
+
+    def _delete_flange(self) -> None:
+        i = self._flange_index()
+        if i is not None:
+            self.edit(f"flange.{i}", None, label=f"flange {i} deleted")
+            self._sync_controls()
+            self._draw_guides()
+
+    def _on_two_bodies(self, event) -> None:
+        if event.client is None:
+            return
+        r = self.studio.recipe
+        if self.two.value and len(r.approach) == 1:
+            a0 = r.approach[0]
+            self.edit(
+                "approach.1",
+                {"angle_deg": (a0.angle_deg + 180.0) % 360.0, "elevation_deg": a0.elevation_deg},
+                label="second approach added",
+            )
+        elif not self.two.value and len(r.approach) == 2:
+            with self._lock:
+                try:
+                    self.studio.apply(without_body_b(r), "second approach removed")
+                except BonescaffoldError as err:
+                    self._show_refusal("approach", str(err))
+                    return
+            self._sync_controls()
+            self._after_edit(False)
+
+    def _on_architecture(self, event) -> None:
+        if event.client is None:
+            return
+        b = self.porous_body.value
+        a = self.arch.value
+        if a == SOLID:
+            self.edit(f"porous.{b}", None, label=f"body {b}: solid")
+        else:
+            family = "voronoi" if a == "voronoi" else "tpms" if a in TPMS else "lattice"
+            self.edit(
+                f"porous.{b}", {"architecture": a, **NEW_POROUS[family]}, label=f"body {b}: {a}"
+            )
+        self._sync_controls()
+
+    def _on_target_toggle(self, event) -> None:
+        if event.client is None:
+            return
+        b = self.porous_body.value
+        p = self.studio.recipe.porous.get(b)
+        if p is None:
+            self._sync_controls()
+            return
+        d = p.model_dump(mode="json")
+        d.pop("grading", None)
+        if self.use_target.value:
+            d.pop(p.size_name, None)
+            d["porosity"] = 0.7
+        else:
+            d.pop("porosity", None)
+            d[p.size_name] = 1.0
+        self.edit(
+            f"porous.{b}",
+            d,
+            label=f"body {b}: " + ("porosity target" if self.use_target.value else "explicit size"),
+        )
+        self._sync_controls()
+
+    def _on_grading_toggle(self, event) -> None:
+        if event.client is None:
+            return
+        b = self.porous_body.value
+        p = self.studio.recipe.porous.get(b)
+        if p is None:
+            self._sync_controls()
+            return
+        d = p.model_dump(mode="json")
+        if self.graded.value:
+            d.pop(p.size_name, None)
+            d.pop("porosity", None)
+            d["grading"] = {"at_bone": 1.2, "far": 0.8, "distance": 10.0}
+        else:
+            d.pop("grading", None)
+            d[p.size_name] = 1.0
+        self.edit(
+            f"porous.{b}", d, label=f"body {b}: " + ("graded" if self.graded.value else "uniform")
+        )
+        self._sync_controls()
+
+    def _on_click(self, event) -> None:
+        with self._lock:
+            try:
+                hit, new = self.studio.click(event.ray_origin, event.ray_direction)
+            except BonescaffoldError as err:
+                self._show_refusal(_group_of(self.studio.placement.tool), str(err))
+                return
+        self.prompt.content = self.studio.placement.prompt()
+        if hit is not None:
+            self._nodes["pick"] = self.server.scene.add_icosphere(
+                "/pick", radius=0.8, color=(250, 40, 120), position=tuple(hit.point)
+            )
+        self._draw_guides()
+        if new is not None:
+            if self.studio.placement.tool == "none":
+                self.tool.value = "Off"
+            self._sync_controls()
+            self._after_edit(False)
+
+    def _on_connect(self, client) -> None:
+        """Look at the ROI from where body a comes in: the defect faces the viewer."""
+        from ..workflow.stages import directions
+
+        v = self.studio.bone.vertices
+        r = self.studio.recipe
+        look = 0.5 * (np.asarray(r.roi.p0) + np.asarray(r.roi.p1))
+        span = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+        d = np.asarray(directions(r)["a"], dtype=np.float64)
+        d /= np.linalg.norm(d)
+        client.camera.far = 10.0 * span
+        client.camera.near = 0.05
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        client.camera.position = tuple(look - 0.8 * span * d + np.array([0.0, 0.0, 0.1 * span]))
+        client.camera.look_at = tuple(look)
+
+    def _on_upload(self, event) -> None:
+        f = self.server.gui  # noqa: F841 - the handle holds the file
+        up = event.target.value
+        try:
+            path = save_upload(self.studio.workdir, up.name, up.content)
+        except BonescaffoldError as err:
+            self._show_refusal("input", str(err))
+            return
+        self.entries.options = self._entry_options()
+        self.entries.value = path.relative_to(self.studio.workdir).as_posix()
+        self.case_md.content = f"uploaded `{self.entries.value}`: press Open"
+
+    def _open_entry(self) -> None:
+        name = self.entries.value
+        label = int(self.label_no.value) or None
+        self.case_md.content = f"opening `{name}` …"
+        try:
+            new = Studio.open(
+                self.studio.workdir,
+                None if name == "phantom" else name,
+                label=label,
+                cache_dir=self.studio.cache_dir,
+                draft_voxel=self.studio.draft_voxel,
+            )
+        except BonescaffoldError as err:
+            self._show_refusal("input", str(err))
+            self.case_md.content = ""
+            return
+        self.worker.idle(60.0)
+        with self._lock:
+            self.studio = new
+        self.case_md.content = f"opened `{name}`" + (
+            f" (labels {', '.join(map(str, new.labels))})" if new.labels else ""
+        )
+        for k in ("solid/a", "solid/b", "porous/a", "porous/b", "collide"):
+            node = self._nodes.pop(k, None)
+            if node is not None:
+                node.remove()
+        self._draw_bone()
+        self._draw_guides()
+        self._sync_controls()
+        for client in self.server.get_clients().values():
+            self._on_connect(client)
+        self.recompute(draft=False)
+
+    def _save(self) -> None:
+        try:
+            path = self.studio.save(self.recipe_name.value)
+        except BonescaffoldError as err:
+            self._show_refusal("input", str(err))
+            return
+        self.case_md.content = f"saved `{path.relative_to(self.studio.workdir)}`"
+        self.entries.options = self._entry_options()
+
+    def _export(self) -> None:
+        self.export_md.content = "writing outputs …"
+
+        def job(superseded):
+            t0 = time.perf_counter()
+            try:
+                report = self.studio.export(self.out_name.value)
+            except BonescaffoldError as err:
+                self.export_md.content = f"**refused:** {_md(str(err))}"
+                return
+            ok = all(m.get("printable", False) for m in report.get("meshes", {}).values())
+            self.export_md.content = (
+                f"wrote `{self.out_name.value}/` in {time.perf_counter() - t0:.1f} s: "
+                + (
+                    "every mesh passed the printability check"
+                    if ok
+                    else "**a mesh failed the check**"
+                )
+            )
+            self.events.append((time.time(), "exported"))
+
+        self.worker.submit(job)
+
+    # computing -----------------------------------------------------------------------------
+    def recompute(self, *, draft: bool) -> None:
+        with self._lock:
+            recipe = self.studio.recipe
+        self.worker.submit(lambda superseded: self._compute(recipe, draft, superseded))
+
+    def _compute(self, recipe, draft: bool, superseded) -> None:
+        t0 = time.perf_counter()
+        voxel = (
+            self.studio.draft_voxel
+            if draft and self.studio.draft_voxel > recipe.voxel
+            else recipe.voxel
+        )
+
+        def on_stage(name: str) -> None:
+            self.status.content = f"**computing** `{name}` (voxel {voxel:g} mm) …"
+
+        try:
+            prev = self.studio.compute(
+                recipe,
+                draft=draft,
+                superseded=superseded,
+                on_stage=on_stage,
+                on_meshes=self._draw_solids,
+            )
+        except Superseded:
+            return
+        except BonescaffoldError as err:
+            self._show_refusal(err.full_key or "", str(err))
+            self.status.content = "**refused** (the last good design stays on screen): " + _md(
+                str(err)
+            )
+            return
+        ran = sorted(prev.stages, key=lambda s: -s[1])[:4]
+        self.status.content = (
+            f"**{'draft' if prev.draft else 'design'}** at {prev.voxel:g} mm: "
+            f"{prev.seconds:.2f} s"
+            + ("; " + ", ".join(f"{n} {s:.2f} s" for n, s in ran) if ran else " (all cached)")
+        )
+        self._show_refusal(None, "")
+        self._draw_porous(prev)
+        self._draw_insertion_plot(prev)
+        self._draw_insertion()
+        self._draw_results(prev)
+        self._draw_guides()
+        self.events.append(
+            (time.time(), f"{'draft' if prev.draft else 'final'} {time.perf_counter() - t0:.3f}")
+        )
+
+    def _job_failed(self, exc: BaseException) -> None:
+        self.status.content = (
+            f"**internal error** (the last good design stays on screen): {_md(repr(exc))}"
+        )
+
+    # drawing -------------------------------------------------------------------------------
+    def _draw_bone(self) -> None:
+        m = self.studio.bone_view
+        self._nodes["bone"] = self.server.scene.add_mesh_simple(
+            "/bone",
+            m.vertices.astype(np.float32),
+            m.faces.astype(np.uint32),
+            color=BONE_RGB,
+            opacity=0.35 if self.translucent.value else None,
+            visible=self.show_bone.value,
+        )
+
+    def _draw_solids(self, prev: Preview) -> None:
+        self._bodies_now = prev
+        for b, m in prev.solids.items():
+            self._mesh_node(f"solid/{b}", m, BODY_RGB[b], self.show_solid.value)
+        for b in ("a", "b"):
+            if b not in prev.solids:
+                node = self._nodes.pop(f"solid/{b}", None)
+                if node is not None:
+                    node.remove()
+        self.last_drawn = time.time()
+        self.events.append((self.last_drawn, "meshes drawn"))
+
+    def _draw_porous(self, prev: Preview) -> None:
+        if prev.draft:
+            return
+        for b in ("a", "b"):
+            m = prev.porous.get(b)
+            if m is None:
+                node = self._nodes.pop(f"porous/{b}", None)
+                if node is not None:
+                    node.remove()
+                continue
+            self._mesh_node(f"porous/{b}", m, POROUS_RGB[b], self.show_porous.value)
+        # a porous body replaces its solid in the view
+        for b in prev.porous:
+            node = self._nodes.get(f"solid/{b}")
+            if node is not None:
+                node.visible = self.show_solid.value and not self.show_porous.value
+
+    def _mesh_node(self, name: str, m, rgb, visible: bool) -> None:
+        m = self._clipped(m)
+        self._nodes[name] = self.server.scene.add_mesh_simple(
+            f"/{name}",
+            m.vertices.astype(np.float32),
+            m.faces.astype(np.uint32),
+            color=rgb,
+            visible=visible,
+            side="double" if self.clip_on.value else "front",
+        )
+
+    def _clipped(self, m):
+        if not self.clip_on.value:
+            return m
+        from .section import clip_mesh
+
+        ax = "xyz".index(self.clip_axis.value)
+        lo, hi = self.studio.bone.vertices.min(axis=0), self.studio.bone.vertices.max(axis=0)
+        r = self.studio.recipe.roi
+        a = np.minimum(r.p0, r.p1)[ax] - r.radius
+        b = np.maximum(r.p0, r.p1)[ax] + r.radius
+        a, b = max(a, lo[ax]), min(b, hi[ax])
+        at = a + (b - a) * self.clip_at.value / 100.0
+        normal = np.zeros(3)
+        normal[ax] = 1.0
+        return clip_mesh(m, at * normal, normal)
+
+    def _redraw_views(self) -> None:
+        bone = self.studio.bone_view
+        if self.clip_on.value:
+            bone = self._clipped(bone)
+        self._nodes["bone"] = self.server.scene.add_mesh_simple(
+            "/bone",
+            bone.vertices.astype(np.float32),
+            bone.faces.astype(np.uint32),
+            color=BONE_RGB,
+            opacity=0.35 if self.translucent.value else None,
+            visible=self.show_bone.value,
+            side="double" if self.clip_on.value else "front",
+        )
+        prev = self.studio.last
+        if prev is None:
+            return
+        self._draw_solids(prev)
+        self._draw_porous(prev)
+        self._draw_insertion()
+
+    def _draw_guides(self) -> None:
+        """The ROI axis and end points, the guide curves, the flange lines, the approach
+        arrows and the split plane."""
+        scene = self.server.scene
+        r = self.studio.recipe
+        p0, p1 = np.asarray(r.roi.p0), np.asarray(r.roi.p1)
+        scene.add_line_segments(
+            "/roi/axis", np.array([[p0, p1]], np.float32), (40, 160, 60), thickness=0.6
+        )
+        for name, p in (("p0", p0), ("p1", p1)):
+            h = scene.add_transform_controls(
+                f"/roi/{name}", scale=8.0, disable_rotations=True, position=tuple(p)
+            )
+            h.on_update(lambda e, name=name: self._on_drag_end(e, name))
+        for k in list(self._nodes):
+            if k.startswith(("guide/", "flange/")):
+                self._nodes.pop(k).remove()
+        for i, c in enumerate(r.guided.curves):
+            pts = np.asarray(c, np.float32)
+            seg = np.stack([pts[:-1], pts[1:]], axis=1)
+            self._nodes[f"guide/{i}"] = scene.add_line_segments(
+                f"/guide/{i}", seg, (150, 60, 200), thickness=0.5
+            )
+            self._nodes[f"guide/{i}/pts"] = scene.add_point_cloud(
+                f"/guide/{i}/pts", pts, (150, 60, 200), point_size=1.2, point_shape="circle"
+            )
+        for i, f in enumerate(r.flange):
+            seg = np.asarray([f.line], np.float32)
+            self._nodes[f"flange/{i}"] = scene.add_line_segments(
+                f"/flange/{i}", seg, BODY_RGB[f.body], thickness=0.8
+            )
+        mid = 0.5 * (p0 + p1)
+        prev = self.studio.last
+        if prev is not None and prev.directions:
+            span = max(2.5 * r.roi.radius, 20.0)
+            arrows = np.array(
+                [
+                    [mid - span * np.asarray(d) * 1.6, mid - span * np.asarray(d) * 0.8]
+                    for d in prev.directions.values()
+                ],
+                np.float32,
+            )
+            colors = np.array([BODY_RGB[b] for b in prev.directions], np.uint8)
+            scene.add_arrows(
+                "/approach", arrows, colors, shaft_radius=0.6, head_radius=1.6, head_length=3.0
+            )
+
+    def _on_drag_end(self, event, name: str) -> None:
+        if getattr(event, "phase", "end") != "end":
+            return
+        pos = [round(float(x), 3) for x in event.target.position]
+        self.edit(f"roi.{name}", pos, label=f"ROI {name} dragged")
+        self._draw_guides()
+
+    def _draw_insertion_plot(self, prev: Preview) -> None:
+        import viser.uplot as up  # noqa: F401 - typed dicts
+
+        if not prev.insertion:
+            return
+        lines = []
+        for b, res in prev.insertion.items():
+            lines.append(
+                f"body {b}: peak overlap {res['max_overlap_mm3']:.2f} mm³ over "
+                f"{res['travel_mm'][0]:.0f} mm of travel"
+            )
+        order = " then ".join(prev.order)
+        self.insertion_md.content = f"order: {order}  \n" + "  \n".join(lines)
+        first = next(iter(prev.insertion.values()))
+        x = np.asarray(first["travel_mm"], np.float64)[::-1]
+        ys = []
+        for res in prev.insertion.values():
+            t = np.asarray(res["travel_mm"], np.float64)[::-1]
+            ys.append(np.interp(x, t, np.asarray(res["overlap_mm3"], np.float64)[::-1]))
+        data = (x, *ys)
+        series = (
+            {"label": "travel (mm)"},
+            *({"label": f"overlap {b} (mm³)", "stroke": _hex(BODY_RGB[b])} for b in prev.insertion),
+        )
+        if self.insertion_plot is not None:
+            self.insertion_plot.remove()
+        self.insertion_plot = self.server.gui.add_uplot(
+            data,
+            series,
+            title="overlap vs remaining travel",
+            aspect=1.6,
+            order=self.insertion_md.order + 0.01,
+        )
+
+    def _draw_insertion(self) -> None:
+        """Bodies moved along their paths for the insertion slider (0 %: all outside, 100 %:
+        all seated, one body after the other in their order) and the colliding samples."""
+        prev = self.studio.last
+        if prev is None or not prev.insertion:
+            return
+        n = len(prev.order)
+        f = self.travel.value / 100.0 * n
+        moving, travel_now = None, 0.0
+        for k, b in enumerate(prev.order):
+            res = prev.insertion[b]
+            start = float(res["travel_mm"][0])
+            s = start * (1.0 - float(np.clip(f - k, 0.0, 1.0)))
+            if 0.0 < f - k < 1.0:
+                moving, travel_now = b, s
+            d = np.asarray(prev.directions[b])
+            for kind in ("solid", "porous"):
+                node = self._nodes.get(f"{kind}/{b}")
+                if node is not None:
+                    node.position = tuple(-s * d)
+        pts = self.studio.colliding_points(moving, travel_now) if moving else np.zeros((0, 3))
+        old = self._nodes.pop("collide", None)
+        if old is not None:
+            old.remove()
+        if len(pts):
+            self._nodes["collide"] = self.server.scene.add_point_cloud(
+                "/collide", pts.astype(np.float32), COLLIDE_RGB, point_size=0.5
+            )
+
+    def _play_insertion(self) -> None:
+        if self._play is not None and self._play.is_alive():
+            return
+
+        def run():
+            for v in np.linspace(0.0, 100.0, 41):
+                self.travel.value = float(v)
+                time.sleep(0.1)
+
+        self._play = threading.Thread(target=run, daemon=True)
+        self._play.start()
+
+    def _draw_results(self, prev: Preview) -> None:
+        rows = [
+            "| body | triangles | printable | porosity | mean pore Ø | connected | thinnest |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        nozzle = prev.recipe.evaluation.nozzle_mm
+        for b, m in prev.solids.items():
+            chk = prev.checks.get(f"solid_{b}")
+            ok = "—" if chk is None else ("yes" if chk["printable"] else "**NO**")
+            ev = prev.evaluation.get(b)
+            if ev is None:
+                rows.append(f"| {b} solid | {m.n_faces:,} | {ok} | — | — | — | — |")
+                continue
+            pm = prev.porous[b]
+            pchk = prev.checks.get(f"porous_{b}")
+            pok = "—" if pchk is None else ("yes" if pchk["printable"] else "**NO**")
+            pores = ev["pores"].effective_diameter_mm
+            mean = f"{pores.mean():.2f} mm" if len(pores) else "no pore"
+            t = ev["min_thickness_mm"]
+            thin = f"{t:.2f} mm" + (" **< nozzle**" if t < nozzle else "")
+            rows.append(f"| {b} solid | {m.n_faces:,} | {ok} | | | | |")
+            rows.append(
+                f"| {b} {ev['architecture']} | {pm.n_faces:,} | {pok} | {ev['porosity']:.1%} | "
+                f"{mean} | {ev['interconnectivity']:.1%} | {thin} |"
+            )
+        note = (
+            ""
+            if not prev.draft
+            else "\n\n(draft: porous bodies and evaluation follow when the control rests)"
+        )
+        self.results_md.content = "\n".join(rows) + f"\n\nnozzle {nozzle:g} mm" + note
+        if prev.evaluation:
+            self._draw_histogram(prev)
+
+    def _draw_histogram(self, prev: Preview) -> None:
+        allv = np.concatenate(
+            [ev["pores"].effective_diameter_mm for ev in prev.evaluation.values()]
+        )
+        if len(allv) == 0:
+            return
+        edges = np.histogram_bin_edges(allv, bins=prev.recipe.evaluation.histogram_bins)
+        centers = 0.5 * (edges[:-1] + edges[1:])
+        ys = [
+            np.histogram(ev["pores"].effective_diameter_mm, bins=edges)[0].astype(np.float64)
+            for ev in prev.evaluation.values()
+        ]
+        series = (
+            {"label": "pore Ø (mm)"},
+            *(
+                {
+                    "label": f"pores {b}",
+                    "stroke": _hex(POROUS_RGB[b]),
+                    "fill": _hex(POROUS_RGB[b]) + "55",
+                }
+                for b in prev.evaluation
+            ),
+        )
+        if self.hist_plot is not None:
+            self.hist_plot.remove()
+        self.hist_plot = self.server.gui.add_uplot(
+            (centers, *ys),
+            series,
+            title="effective pore diameter (count)",
+            aspect=1.6,
+            order=self.results_md.order + 0.01,
+        )
+
+    # state → controls ------------------------------------------------------------------------
+    def _sync_controls(self) -> None:
+        """Every control shows the current recipe (after undo/redo, a selection, a refusal)."""
+        r = self.studio.recipe
+        self.flange_sel.options = self._flange_options(r)
+        self.curve_sel.options = self._curve_options(r)
+        self.two.value = len(r.approach) == 2
+        p = r.porous.get(self.porous_body.value)
+        self.arch.value = SOLID if p is None else p.architecture
+        self.use_target.value = p is not None and p.porosity is not None
+        self.graded.value = p is not None and p.grading is not None
+        for b in self._bindings:
+            key = b.key()
+            b.handle.disabled = key is None or (
+                key.startswith("approach.1") and len(r.approach) < 2
+            )
+            try:
+                v = b.read(r)
+            except (IndexError, KeyError, AttributeError):
+                continue
+            h = b.handle
+            if hasattr(h, "min") and h.min is not None:
+                v = _clamp(v, h.min, h.max)
+            h.value = v
+        self._sync_history()
+
+    def _sync_history(self) -> None:
+        h = self.studio.history
+        self.undo_btn.disabled = not h.can_undo
+        self.redo_btn.disabled = not h.can_redo
+        labels = h.labels()[-8:]
+        self.history_md.content = "  \n".join(
+            ("**→ " + t + "**") if cur else t for t, cur in labels
+        )
+
+    def _show_refusal(self, key: str | None, message: str) -> None:
+        group = _group_of(key or "")
+        for g, md in self.refusal_md.items():
+            md.content = f"**refused:** {_md(message)}" if message and g == group else ""
+        if message and group not in self.refusal_md:
+            self.status.content = f"**refused:** {_md(message)}"
+
+
+def _group_of(key: str) -> str:
+    if key in ("roi", "roi_p0", "roi_p1"):
+        return "roi"
+    if key == "guide":
+        return "guided"
+    head = key.split(".")[0]
+    return head if head in GROUPS else ""
+
+
+def _clamp(v, lo, hi):
+    return min(max(v, lo), hi)
+
+
+def _hex(rgb) -> str:
+    return "#" + "".join(f"{c:02x}" for c in rgb)
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "\\|").replace("*", "\\*").replace("_", "\\_")
