@@ -57,7 +57,7 @@ def set_key(recipe: Recipe, key: str, value: Any) -> Recipe:
         node = _child(node, part, key, create=parts[depth + 1] if depth + 1 < len(parts) else "")
     last = parts[-1]
     if isinstance(node, list):
-        i = _index(last, len(node) + (value is not None), key)
+        i = _index(last, len(node), key, append=value is not None)
         if value is None:
             del node[i]
         elif i == len(node):
@@ -102,12 +102,13 @@ def _child(node: Any, part: str, key: str, create: str) -> Any:
     raise ParameterError(f"{key} is not a recipe key", key=key)
 
 
-def _index(part: str, n: int, key: str) -> int:
+def _index(part: str, n: int, key: str, *, append: bool = False) -> int:
+    """The list index ``part`` of a list of ``n`` items (``n`` itself too when ``append``)."""
     try:
         i = int(part)
     except ValueError:
         raise ParameterError(f"{key}: {part!r} is not a list index", key=key) from None
-    if not 0 <= i < max(n, 1) or i > n:
+    if not 0 <= i < n + int(append):
         raise ParameterError(f"{key}: there is no item {i} (there are {n})", key=key)
     return i
 

@@ -301,8 +301,18 @@ class Studio:
     def recipe_text(self, target: Path) -> str:
         """The TOML to save at ``target``: the opened file's own text when the recipe is
         unchanged, else the recipe with its input path relative to ``target``'s folder."""
-        if self.source is not None and self.recipe == self.history.steps[0].recipe:
-            return self.source[1]
+        unchanged = self.recipe == self.history.steps[0].recipe
+        if unchanged and self.source is not None:
+            # the file's own text (comments, order) unless its relative input paths would
+            # point elsewhere from another folder
+            inp = self.recipe.input
+            relative = any(
+                getattr(inp, k) is not None
+                and not Path(_source_value(self.source[1], k)).is_absolute()
+                for k in ("mesh", "volume")
+            )
+            if target.parent.resolve() == self.source[0].parent.resolve() or not relative:
+                return self.source[1]
         r = self.recipe
         inp = r.input
         for key in ("mesh", "volume"):
@@ -338,6 +348,13 @@ class Studio:
         except BonescaffoldError as err:
             self.refusal = Refusal(err.full_key or "", str(err))
             raise
+
+
+def _source_value(text: str, key: str) -> str:
+    """``input.<key>`` as the recipe file spells it."""
+    import tomllib
+
+    return str(tomllib.loads(text).get("input", {}).get(key, ""))
 
 
 def _shown(value) -> str:
