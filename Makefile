@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 OUT ?= demo_out
 
-.PHONY: demo test bench lint format clean
+.PHONY: demo test app bench lint format clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/bonescaffold demo --out $(OUT)
+
+# the design studio on the phantom: open the URL it prints (Ctrl-C stops it)
+app: $(STAMP)
+	$(BIN)/bonescaffold app $(if $(PORT),--port $(PORT))
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q

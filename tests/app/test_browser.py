@@ -19,7 +19,9 @@ from PIL import Image
 from bonescaffold.workflow.demo import phantom_recipe
 from bonescaffold.workflow.recipe import recipe_to_toml
 
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+CHROMIUM = shutil.which("chromium") or (
+    "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None
+)
 REQUIRED = os.environ.get("BONESCAFFOLD_REQUIRE_CROSSCHECKS") == "1"
 ARTIFACTS = Path(os.environ.get("BONESCAFFOLD_ARTIFACTS", "test-artifacts")) / "app"
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader"]
@@ -62,7 +64,9 @@ def studio_app(tmp_path_factory):
     from bonescaffold.app.studio import Studio
 
     if CHROMIUM is None:
-        pytest.fail("chromium is not installed (BONESCAFFOLD_REQUIRE_CROSSCHECKS=1): apt-get install chromium")
+        pytest.fail(
+            "chromium is not installed (BONESCAFFOLD_REQUIRE_CROSSCHECKS=1): apt install chromium"
+        )
     work = tmp_path_factory.mktemp("studio")
     (work / "case.toml").write_text(recipe_to_toml(phantom_recipe(voxel=0.8, porous=False)))
     studio = Studio.open(work, "case.toml", draft_voxel=1.0)
@@ -114,18 +118,23 @@ def test_design_session_in_the_browser(studio_app, page):
     _shot(page, "1-loaded")
     assert _drawn_share(before) > 0.03
 
-    # 2. move body a's approach angle with the keyboard on its slider
+    # 2. move body a's approach angle: type into the number box beside its slider (arrow
+    # keys would also turn the camera)
     old_node = app._nodes["solid/a"]
     angle0 = app.studio.recipe.approach[0].angle_deg
     thumb = page.locator('[role=slider][aria-valuemax="360"]').first
-    thumb.focus()
-    for _ in range(12):
-        page.keyboard.press("ArrowRight")
+    box = thumb.locator(
+        "xpath=ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]"
+    ).first
+    box.fill(f"{angle0 + 12:g}")
+    box.press("Enter")
     _wait(lambda: app.studio.recipe.approach[0].angle_deg == angle0 + 12, 20, "the angle edit")
     _wait(
-        lambda: app.studio.last.recipe.approach[0].angle_deg == angle0 + 12
-        and not app.studio.last.draft
-        and app.worker.idle(0.01),
+        lambda: (
+            app.studio.last.recipe.approach[0].angle_deg == angle0 + 12
+            and not app.studio.last.draft
+            and app.worker.idle(0.01)
+        ),
         120,
         "the design at the new angle",
     )
@@ -136,26 +145,33 @@ def test_design_session_in_the_browser(studio_app, page):
     _shot(page, "2-angle-moved")
     assert np.abs(after - before).sum(axis=2).astype(bool).mean() > 0.001
 
-    # 3. place a flange by two clicks on the bone, where body a's flange 0 lies (its ends
-    # are on the bone and over the scaffold, so the engine accepts the plate)
+    # 3. place a flange by two clicks on the bone: from where body a's flange 0 starts
+    # (over the cavity, so the plate is fused to the scaffold) to the middle of the shaft as
+    # seen from the camera, towards where that flange ends
     n_flanges = len(app.studio.recipe.flange)
     ref = np.asarray(app.studio.recipe.flange[0].line)
+    r = app.studio.recipe.roi
+    axis = np.asarray(r.p1) - np.asarray(r.p0)
+    s1 = (ref[1] - np.asarray(r.p0)) @ axis / (axis @ axis)
+    # (away from the ROI's end points, whose drag handles take the clicks there)
+    aims = [ref[0], np.asarray(r.p0) + float(np.clip(0.5 * (0.5 + s1), 0.3, 0.7)) * axis]
     page.get_by_role("button", name="Flange line").click()
     _wait(lambda: app.studio.placement.tool == "flange", 10, "the flange tool")
-    page.mouse.click(*_screen_of(app, page, ref[0]))
+    page.mouse.click(*_screen_of(app, page, aims[0]))
     _wait(lambda: len(app.studio.placement.pending) == 1, 10, "the flange's first end")
-    page.mouse.click(*_screen_of(app, page, ref[1]))
+    page.mouse.click(*_screen_of(app, page, aims[1]))
     _wait(lambda: len(app.studio.recipe.flange) == n_flanges + 1, 10, "the new flange")
     line = np.asarray(app.studio.recipe.flange[-1].line)
     assert app.studio.recipe.flange[-1].body == "a"
-    # each picked point is on the bone, on the ray from the camera through the point aimed
-    # at (within the pixel the click was rounded to); the second end lies on the bone
+    # each picked point is the bone's first crossing of the ray from the camera through the
+    # point aimed at (within the pixel the click was rounded to)
     cam = np.asarray(next(iter(app.server.get_clients().values())).camera.position)
-    for hit, aim in zip(line, ref, strict=True):
+    for hit, aim in zip(line, aims, strict=True):
         ray = (aim - cam) / np.linalg.norm(aim - cam)
         off = (hit - cam) - ((hit - cam) @ ray) * ray
         assert np.linalg.norm(off) < 1.5
-    assert np.linalg.norm(line[1] - ref[1]) < 3.0
+        expected = app.studio.picker.pick(cam, ray).point
+        assert np.linalg.norm(hit - expected) < 2.0
     _wait(lambda: app.worker.idle(0.01), 120, "the design with the flange")
     assert app.studio.refusal is None, app.studio.refusal
     assert app.studio.last.recipe == app.studio.recipe

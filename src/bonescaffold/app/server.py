@@ -69,7 +69,7 @@ class StudioApp:
     """The studio served on ``host:port`` (127.0.0.1 by default)."""
 
     def __init__(
-        self, studio: Studio, *, host: str = "127.0.0.1", port: int = 8080, settle_s: float = 0.35
+        self, studio: Studio, *, host: str = "127.0.0.1", port: int = 8080, settle_s: float = 0.25
     ) -> None:
         import viser
 
@@ -900,7 +900,7 @@ class StudioApp:
             )
             h.on_update(lambda e, name=name: self._on_drag_end(e, name))
         for k in list(self._nodes):
-            if k.startswith(("guide/", "flange/")):
+            if k.startswith(("guide/", "guide_points/", "flange/")):
                 self._nodes.pop(k).remove()
         for i, c in enumerate(r.guided.curves):
             pts = np.asarray(c, np.float32)
@@ -908,8 +908,8 @@ class StudioApp:
             self._nodes[f"guide/{i}"] = scene.add_line_segments(
                 f"/guide/{i}", seg, (150, 60, 200), thickness=0.5
             )
-            self._nodes[f"guide/{i}/pts"] = scene.add_point_cloud(
-                f"/guide/{i}/pts", pts, (150, 60, 200), point_size=1.2, point_shape="circle"
+            self._nodes[f"guide_points/{i}"] = scene.add_point_cloud(
+                f"/guide_points/{i}", pts, (150, 60, 200), point_size=1.2, point_shape="circle"
             )
         for i, f in enumerate(r.flange):
             seg = np.asarray([f.line], np.float32)
@@ -928,9 +928,35 @@ class StudioApp:
                 np.float32,
             )
             colors = np.array([BODY_RGB[b] for b in prev.directions], np.uint8)
+            self._draw_split_plane(prev, span)
             scene.add_arrows(
                 "/approach", arrows, colors, shaft_radius=0.6, head_radius=1.6, head_length=3.0
             )
+
+    def _draw_split_plane(self, prev: Preview, span: float) -> None:
+        """The plane between the two bodies (a translucent square through its point)."""
+        node = self._nodes.pop("split", None)
+        if node is not None:
+            node.remove()
+        if prev.plane is None:
+            return
+        point, normal = prev.plane
+        n = np.asarray(normal, dtype=np.float64)
+        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        c = np.asarray(point, dtype=np.float64)
+        corners = np.array(
+            [c + span * (a * u + b * v) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        )
+        self._nodes["split"] = self.server.scene.add_mesh_simple(
+            "/split",
+            corners.astype(np.float32),
+            np.array([[0, 1, 2], [0, 2, 3]], np.uint32),
+            color=(120, 200, 120),
+            opacity=0.3,
+            side="double",
+        )
 
     def _on_drag_end(self, event, name: str) -> None:
         if getattr(event, "phase", "end") != "end":

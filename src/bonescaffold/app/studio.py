@@ -47,6 +47,7 @@ class Preview:
     insertion: dict[str, dict] = field(default_factory=dict)
     order: tuple[str, ...] = ()
     directions: dict[str, list[float]] = field(default_factory=dict)
+    plane: tuple[list[float], list[float]] | None = None  # the split plane: point, normal
     evaluation: dict[str, dict] = field(default_factory=dict)
     checks: dict[str, dict] = field(default_factory=dict)
     stages: list[tuple[str, float]] = field(default_factory=list)  # what ran, seconds each
@@ -246,6 +247,8 @@ class Studio:
             bodies = step("bodies")
             prev.order = tuple(bodies.order)
             prev.directions = {k: [float(x) for x in v] for k, v in bodies.directions.items()}
+            if bodies.plane is not None:
+                prev.plane = (bodies.plane.point.tolist(), bodies.plane.normal.tolist())
             for b in run.bodies:
                 prev.solids[b] = step(f"solid_mesh_{b}")
             prev.seconds = time.perf_counter() - t0
