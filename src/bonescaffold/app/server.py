@@ -10,6 +10,7 @@ full-resolution bone here (:mod:`bonescaffold.app.picking`).
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +37,13 @@ NEW_POROUS = {
     "lattice": {"cell_size": 4.0, "strut_diameter": 1.0},
     "tpms": {"cell_size": 6.0, "thickness": 1.0},
 }
+#: the thinnest strut or wall the engine resolves, in voxels (a smaller starting size is
+#: raised to it, so that a newly chosen architecture is not refused at once)
+MIN_SIZE_VOXELS = 2.0
+#: starting grading when it is switched on (mm)
+NEW_GRADING = {"at_bone": 1.2, "far": 0.8, "distance": 10.0}
+#: an engine message that names its recipe key ("... key flange.0.line: ...")
+_KEY_IN_MESSAGE = re.compile(r"\bkey ([a-z_]+(?:\.[A-Za-z0-9_]+)*):")
 #: recipe tables a refusal is shown under (longest prefix wins)
 GROUPS = (
     "input",
@@ -83,6 +91,9 @@ class StudioApp:
         self._timer: threading.Timer | None = None
         self._bindings: list[Binding] = []
         self._nodes: dict[str, Any] = {}
+        self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
+        self._handles: dict[str, Any] = {}  # the ROI end points' drag handles
+        self._export_to: str | None = None  # an output folder asked for, written after a design
         self._play: threading.Thread | None = None
         self.last_drawn: float = 0.0  # time.time() when the last meshes were sent
         self.events: list[tuple[float, str]] = []  # (time, what) for benchmarks and tests
@@ -191,7 +202,11 @@ class StudioApp:
             with gui.add_folder("Flanges"):
                 self.flange_sel = gui.add_dropdown("flange", self._flange_options(r))
                 self.flange_sel.on_update(lambda e: self._sync_controls())
-                self.flange_body = gui.add_dropdown("new flange's body", ("a", "b"))
+                self.flange_body = gui.add_dropdown("new flange's body", tuple(r.bodies))
+                self.replace_line = gui.add_button("Re-place its line (next two clicks)")
+                self.replace_line.on_click(
+                    lambda e: self._set_tool("flange", flange=self._flange_index())
+                )
                 fl = self._flange_key
                 self._slider(fl("width"), "width (mm)", 1.0, 30.0, 0.5, self._flange_read("width"))
                 self._slider(
@@ -219,8 +234,8 @@ class StudioApp:
                         self._profile_read(j),
                         write=self._profile_write(j),
                     )
-                df = gui.add_button("Delete flange")
-                df.on_click(lambda e: self._delete_flange())
+                self.delete_flange = gui.add_button("Delete flange")
+                self.delete_flange.on_click(lambda e: self._delete_flange())
                 self._refusal_slot("flange")
             with gui.add_folder("Finish"):
                 self._slider(
@@ -230,7 +245,7 @@ class StudioApp:
                 self._refusal_slot("clearance_mm")
                 self._refusal_slot("voxel")
         with tabs.add_tab("Porous"):
-            self.porous_body = gui.add_dropdown("body", ("a", "b"))
+            self.porous_body = gui.add_dropdown("body", tuple(r.bodies))
             self.porous_body.on_update(lambda e: self._sync_controls())
             self.arch = gui.add_dropdown("architecture", (SOLID, *ARCHITECTURES))
             self.arch.on_update(self._on_architecture)
@@ -296,14 +311,14 @@ class StudioApp:
             self.clip_at = gui.add_slider("section at (%)", 0.0, 100.0, 1.0, 50.0)
             for h in (self.clip_on, self.clip_axis, self.clip_at):
                 h.on_update(lambda e: self._redraw_views())
-            with gui.add_folder("Virtual insertion"):
+            with gui.add_folder("Virtual insertion") as self._insertion_box:
                 self.travel = gui.add_slider("insertion (%)", 0.0, 100.0, 1.0, 100.0)
                 self.travel.on_update(lambda e: self._draw_insertion())
                 play = gui.add_button("Play insertion")
                 play.on_click(lambda e: self._play_insertion())
                 self.insertion_md = gui.add_markdown("")
                 self.insertion_plot = None
-        with tabs.add_tab("Results"):
+        with tabs.add_tab("Results") as self._results_tab:
             self.results_md = gui.add_markdown("computing …")
             self.hist_plot = None
             self.out_name = gui.add_text("output folder", "studio_out")
@@ -497,12 +512,14 @@ class StudioApp:
         names = {"ROI axis": "roi", "Guide point": "guide", "Flange line": "flange", "Off": "none"}
         self._set_tool(names[self.tool.value])
 
-    def _set_tool(self, tool: str) -> None:
+    def _set_tool(self, tool: str, *, flange: int | None = None) -> None:
+        """Arm the next clicks: ``flange`` is the flange whose line they re-place (None: a
+        new flange on the body chosen for new flanges)."""
         with self._lock:
             p = self.studio.placement
             p.tool, p.pending, p.move = tool, [], None
             if tool == "flange":
-                p.flange = None  # a new flange; "Move" of a line is its re-placement
+                p.flange = flange
                 p.body = self.flange_body.value
             if tool == "guide":
                 p.curve = self._curve_index()
@@ -517,6 +534,7 @@ class StudioApp:
     def _on_curve_sel(self) -> None:
         self.studio.placement.curve = self._curve_index()
         self.prompt.content = self.studio.placement.prompt()
+        self._sync_controls()  # the point number's range is the curve's
 
     def _move_guide_point(self) -> None:
         i = self._curve_index()
@@ -569,9 +587,13 @@ class StudioApp:
                     self.studio.apply(without_body_b(r), "second approach removed")
                 except BonescaffoldError as err:
                     self._show_refusal("approach", str(err))
+                    self._sync_controls()
                     return
-            self._sync_controls()
+            self._show_refusal(None, "")
             self._after_edit(False)
+        # body b's sliders, flanges and porous table came or went with it
+        self._sync_controls()
+        self._draw_guides()
 
     def _on_architecture(self, event) -> None:
         if event.client is None:
@@ -582,10 +604,16 @@ class StudioApp:
             self.edit(f"porous.{b}", None, label=f"body {b}: solid")
         else:
             family = "voronoi" if a == "voronoi" else "tpms" if a in TPMS else "lattice"
-            self.edit(
-                f"porous.{b}", {"architecture": a, **NEW_POROUS[family]}, label=f"body {b}: {a}"
-            )
+            start = dict(NEW_POROUS[family])
+            size = "thickness" if family == "tpms" else "strut_diameter"
+            start[size] = self._resolvable(start[size])
+            self.edit(f"porous.{b}", {"architecture": a, **start}, label=f"body {b}: {a}")
         self._sync_controls()
+
+    def _resolvable(self, size: float) -> float:
+        """``size`` (mm) raised to the thinnest strut or wall the recipe's voxel resolves."""
+        least = MIN_SIZE_VOXELS * self.studio.recipe.voxel
+        return max(size, float(np.ceil(least * 20.0 - 1e-9) / 20.0))
 
     def _on_target_toggle(self, event) -> None:
         if event.client is None:
@@ -602,7 +630,7 @@ class StudioApp:
             d["porosity"] = 0.7
         else:
             d.pop("porosity", None)
-            d[p.size_name] = 1.0
+            d[p.size_name] = self._resolvable(1.0)
         self.edit(
             f"porous.{b}",
             d,
@@ -622,10 +650,12 @@ class StudioApp:
         if self.graded.value:
             d.pop(p.size_name, None)
             d.pop("porosity", None)
-            d["grading"] = {"at_bone": 1.2, "far": 0.8, "distance": 10.0}
+            far = self._resolvable(NEW_GRADING["far"])
+            at_bone = max(self._resolvable(NEW_GRADING["at_bone"]), 1.5 * far)
+            d["grading"] = {**NEW_GRADING, "at_bone": round(at_bone, 2), "far": far}
         else:
             d.pop("grading", None)
-            d[p.size_name] = 1.0
+            d[p.size_name] = self._resolvable(1.0)
         self.edit(
             f"porous.{b}", d, label=f"body {b}: " + ("graded" if self.graded.value else "uniform")
         )
@@ -633,22 +663,41 @@ class StudioApp:
 
     def _on_click(self, event) -> None:
         with self._lock:
+            tool = self.studio.placement.tool
             try:
                 hit, new = self.studio.click(event.ray_origin, event.ray_direction)
             except BonescaffoldError as err:
-                self._show_refusal(_group_of(self.studio.placement.tool), str(err))
+                self._show_refusal(_group_of(tool), str(err))
+                self.prompt.content = self.studio.placement.prompt()
                 return
-        self.prompt.content = self.studio.placement.prompt()
-        if hit is not None:
-            self._nodes["pick"] = self.server.scene.add_icosphere(
-                "/pick", radius=0.8, color=(250, 40, 120), position=tuple(hit.point)
-            )
+        prompt = self.studio.placement.prompt()
+        if hit is None and tool != "none":
+            prompt = "the click missed the bone: " + prompt
+        self.prompt.content = prompt
+        if hit is not None and tool != "none":
+            with self._draw_lock:
+                self._nodes["pick"] = self.server.scene.add_icosphere(
+                    "/pick", radius=0.8, color=(250, 40, 120), position=tuple(hit.point)
+                )
+        if new is None:
+            self._draw_guides()  # a first end waits for its second
+            return
+        self._show_refusal(None, "")
+        self._sync_controls()
+        self._select_placed(tool)
         self._draw_guides()
-        if new is not None:
-            if self.studio.placement.tool == "none":
-                self.tool.value = "Off"
-            self._sync_controls()
-            self._after_edit(False)
+        self._after_edit(False)
+
+    def _select_placed(self, tool: str) -> None:
+        """Select what a click just made (a new guide curve, a new flange) in its dropdown,
+        so that the controls below it edit that one."""
+        p = self.studio.placement
+        if tool == "guide":
+            self.curve_sel.value = f"curve {p.curve}"
+        elif tool == "flange" and p.flange is not None:
+            options = self._flange_options(self.studio.recipe)
+            if p.flange < len(options):
+                self.flange_sel.value = options[p.flange]
 
     def _on_connect(self, client) -> None:
         """Look at the ROI from where body a comes in: the defect faces the viewer."""
@@ -694,22 +743,36 @@ class StudioApp:
             self._show_refusal("input", str(err))
             self.case_md.content = ""
             return
-        self.worker.idle(60.0)
+        if self._timer is not None:
+            self._timer.cancel()
         with self._lock:
-            self.studio = new
+            self.studio = new  # a job still running on the old case stops at its next step
+            self._export_to = None
+        self._clear_design()
         self.case_md.content = f"opened `{name}`" + (
             f" (labels {', '.join(map(str, new.labels))})" if new.labels else ""
         )
-        for k in ("solid/a", "solid/b", "porous/a", "porous/b", "collide"):
-            node = self._nodes.pop(k, None)
-            if node is not None:
-                node.remove()
         self._draw_bone()
         self._draw_guides()
         self._sync_controls()
         for client in self.server.get_clients().values():
             self._on_connect(client)
         self.recompute(draft=False)
+
+    def _clear_design(self) -> None:
+        """Nothing of the closed case left on screen: its bodies, picks, plots and messages."""
+        with self._draw_lock:
+            for k in list(self._nodes):
+                if k != "bone":
+                    self._nodes.pop(k).remove()
+        for plot in (self.insertion_plot, self.hist_plot):
+            if plot is not None:
+                plot.remove()
+        self.insertion_plot = self.hist_plot = None
+        self._show_refusal(None, "")
+        self.status.content = "computing the first design …"
+        self.results_md.content = "computing …"
+        self.insertion_md.content = self.export_md.content = ""
 
     def _save(self) -> None:
         try:
@@ -721,60 +784,72 @@ class StudioApp:
         self.entries.options = self._entry_options()
 
     def _export(self) -> None:
+        """Write the outputs once the current design is computed: the request rides on the
+        engine's queue, so that neither it nor a design waiting there is dropped for the
+        other (latest wins)."""
+        self._export_to = self.out_name.value
         self.export_md.content = "writing outputs …"
+        self.recompute(draft=False)
 
-        def job(superseded):
-            t0 = time.perf_counter()
-            try:
-                report = self.studio.export(self.out_name.value)
-            except BonescaffoldError as err:
-                self.export_md.content = f"**refused:** {_md(str(err))}"
-                return
-            ok = all(m.get("printable", False) for m in report.get("meshes", {}).values())
-            self.export_md.content = (
-                f"wrote `{self.out_name.value}/` in {time.perf_counter() - t0:.1f} s: "
-                + (
-                    "every mesh passed the printability check"
-                    if ok
-                    else "**a mesh failed the check**"
-                )
-            )
-            self.events.append((time.time(), "exported"))
-
-        self.worker.submit(job)
+    def _write_outputs(self) -> None:
+        name, self._export_to = self._export_to, None
+        if name is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            report = self.studio.export(name)
+        except BonescaffoldError as err:
+            self.export_md.content = f"**refused:** {_md(str(err))}"
+            return
+        ok = all(m.get("printable", False) for m in report.get("meshes", {}).values())
+        self.export_md.content = f"wrote `{name}/` in {time.perf_counter() - t0:.1f} s: " + (
+            "every mesh passed the printability check" if ok else "**a mesh failed the check**"
+        )
+        self.entries.options = self._entry_options()
+        self.events.append((time.time(), "exported"))
 
     # computing -----------------------------------------------------------------------------
     def recompute(self, *, draft: bool) -> None:
         with self._lock:
-            recipe = self.studio.recipe
-        self.worker.submit(lambda superseded: self._compute(recipe, draft, superseded))
+            recipe, studio = self.studio.recipe, self.studio
+        self.worker.submit(lambda superseded: self._job(studio, recipe, draft, superseded))
 
-    def _compute(self, recipe, draft: bool, superseded) -> None:
+    def _job(self, studio: Studio, recipe, draft: bool, superseded) -> None:
+        """One engine job: the design of ``recipe``, then the outputs if they were asked for
+        (a draft leaves them to the final design that follows it)."""
+        self._compute(studio, recipe, draft, superseded)
+        if not draft and studio is self.studio and not superseded():
+            self._write_outputs()
+
+    def _compute(self, studio: Studio, recipe, draft: bool, superseded) -> None:
         t0 = time.perf_counter()
-        voxel = (
-            self.studio.draft_voxel
-            if draft and self.studio.draft_voxel > recipe.voxel
-            else recipe.voxel
-        )
+        voxel = studio.draft_voxel if draft and studio.draft_voxel > recipe.voxel else recipe.voxel
 
         def on_stage(name: str) -> None:
             self.status.content = f"**computing** `{name}` (voxel {voxel:g} mm) …"
 
+        def on_meshes(prev: Preview) -> None:
+            if studio is self.studio:  # (not a case closed meanwhile)
+                self._draw_solids(prev)
+
         try:
-            prev = self.studio.compute(
+            prev = studio.compute(
                 recipe,
                 draft=draft,
-                superseded=superseded,
+                superseded=lambda: superseded() or studio is not self.studio,
                 on_stage=on_stage,
-                on_meshes=self._draw_solids,
+                on_meshes=on_meshes,
             )
         except Superseded:
             return
         except BonescaffoldError as err:
-            self._show_refusal(err.full_key or "", str(err))
-            self.status.content = "**refused** (the last good design stays on screen): " + _md(
-                str(err)
-            )
+            self._show_refusal(_refusal_key(err), str(err))
+            kept = "the last good design stays on screen" if studio.last else "no design yet"
+            self.status.content = f"**refused** ({kept}): " + _md(str(err))
+            if studio.last is None:
+                self.results_md.content = "no design yet: see the refusal above"
+            return
+        if studio is not self.studio:
             return
         ran = sorted(prev.stages, key=lambda s: -s[1])[:4]
         self.status.content = (
@@ -799,18 +874,25 @@ class StudioApp:
 
     # drawing -------------------------------------------------------------------------------
     def _draw_bone(self) -> None:
-        m = self.studio.bone_view
-        self._nodes["bone"] = self.server.scene.add_mesh_simple(
-            "/bone",
-            m.vertices.astype(np.float32),
-            m.faces.astype(np.uint32),
-            color=BONE_RGB,
-            opacity=0.35 if self.translucent.value else None,
-            visible=self.show_bone.value,
-        )
+        with self._draw_lock:
+            m = self.studio.bone_view
+            if self.clip_on.value:
+                m = self._clipped(m)
+            self._nodes["bone"] = self.server.scene.add_mesh_simple(
+                "/bone",
+                m.vertices.astype(np.float32),
+                m.faces.astype(np.uint32),
+                color=BONE_RGB,
+                opacity=0.35 if self.translucent.value else None,
+                visible=self.show_bone.value,
+                side="double" if self.clip_on.value else "front",
+            )
 
     def _draw_solids(self, prev: Preview) -> None:
-        self._bodies_now = prev
+        with self._draw_lock:
+            self._draw_solids_now(prev)
+
+    def _draw_solids_now(self, prev: Preview) -> None:
         for b, m in prev.solids.items():
             self._mesh_node(f"solid/{b}", m, BODY_RGB[b], self.show_solid.value)
         for b in ("a", "b"):
@@ -824,6 +906,10 @@ class StudioApp:
     def _draw_porous(self, prev: Preview) -> None:
         if prev.draft:
             return
+        with self._draw_lock:
+            self._draw_porous_now(prev)
+
+    def _draw_porous_now(self, prev: Preview) -> None:
         for b in ("a", "b"):
             m = prev.porous.get(b)
             if m is None:
@@ -866,28 +952,26 @@ class StudioApp:
         return clip_mesh(m, at * normal, normal)
 
     def _redraw_views(self) -> None:
-        bone = self.studio.bone_view
-        if self.clip_on.value:
-            bone = self._clipped(bone)
-        self._nodes["bone"] = self.server.scene.add_mesh_simple(
-            "/bone",
-            bone.vertices.astype(np.float32),
-            bone.faces.astype(np.uint32),
-            color=BONE_RGB,
-            opacity=0.35 if self.translucent.value else None,
-            visible=self.show_bone.value,
-            side="double" if self.clip_on.value else "front",
-        )
+        """The scene again for the View tab's toggles and cross-section."""
+        with self._draw_lock:
+            self._redraw_views_now()
+
+    def _redraw_views_now(self) -> None:
+        self._draw_bone()
         prev = self.studio.last
         if prev is None:
             return
-        self._draw_solids(prev)
+        self._draw_solids_now(prev)
         self._draw_porous(prev)
         self._draw_insertion()
 
     def _draw_guides(self) -> None:
         """The ROI axis and end points, the guide curves, the flange lines, the approach
         arrows and the split plane."""
+        with self._draw_lock:
+            self._draw_guides_now()
+
+    def _draw_guides_now(self) -> None:
         scene = self.server.scene
         r = self.studio.recipe
         p0, p1 = np.asarray(r.roi.p0), np.asarray(r.roi.p1)
@@ -895,10 +979,7 @@ class StudioApp:
             "/roi/axis", np.array([[p0, p1]], np.float32), (40, 160, 60), thickness=0.6
         )
         for name, p in (("p0", p0), ("p1", p1)):
-            h = scene.add_transform_controls(
-                f"/roi/{name}", scale=8.0, disable_rotations=True, position=tuple(p)
-            )
-            h.on_update(lambda e, name=name: self._on_drag_end(e, name))
+            self._roi_handle(name, p)
         for k in list(self._nodes):
             if k.startswith(("guide/", "guide_points/", "flange/")):
                 self._nodes.pop(k).remove()
@@ -918,8 +999,11 @@ class StudioApp:
             )
         mid = 0.5 * (p0 + p1)
         prev = self.studio.last
+        node = self._nodes.pop("approach", None)
+        if node is not None:
+            node.remove()
         if prev is not None and prev.directions:
-            span = max(2.5 * r.roi.radius, 20.0)
+            span = max(1.2 * r.roi.radius, 15.0)
             arrows = np.array(
                 [
                     [mid - span * np.asarray(d) * 1.6, mid - span * np.asarray(d) * 0.8]
@@ -929,9 +1013,27 @@ class StudioApp:
             )
             colors = np.array([BODY_RGB[b] for b in prev.directions], np.uint8)
             self._draw_split_plane(prev, span)
-            scene.add_arrows(
+            self._nodes["approach"] = scene.add_arrows(
                 "/approach", arrows, colors, shaft_radius=0.6, head_radius=1.6, head_length=3.0
             )
+
+    def _roi_handle(self, name: str, p: np.ndarray) -> None:
+        """The drag handle of ROI end ``name`` at ``p``: made once and moved after, so that a
+        design arriving while the engineer drags it does not snatch it from under the pointer;
+        drawn through the bone, which hides the axis it sits on."""
+        h = self._handles.get(name)
+        if h is None:
+            h = self.server.scene.add_transform_controls(
+                f"/roi/{name}",
+                scale=8.0,
+                disable_rotations=True,
+                depth_test=False,
+                position=tuple(p),
+            )
+            h.on_update(lambda e, name=name: self._on_drag_end(e, name))
+            self._handles[name] = h
+        elif np.abs(np.asarray(h.position) - p).max() > 1e-3:
+            h.position = tuple(float(x) for x in p)
 
     def _draw_split_plane(self, prev: Preview, span: float) -> None:
         """The plane between the two bodies (a translucent square through its point)."""
@@ -959,6 +1061,8 @@ class StudioApp:
         )
 
     def _on_drag_end(self, event, name: str) -> None:
+        """A ROI end handle let go: its end point moves there (a refused position puts the
+        handle back)."""
         if getattr(event, "phase", "end") != "end":
             return
         pos = [round(float(x), 3) for x in event.target.position]
@@ -966,8 +1070,6 @@ class StudioApp:
         self._draw_guides()
 
     def _draw_insertion_plot(self, prev: Preview) -> None:
-        import viser.uplot as up  # noqa: F401 - typed dicts
-
         if not prev.insertion:
             return
         lines = []
@@ -991,17 +1093,24 @@ class StudioApp:
         )
         if self.insertion_plot is not None:
             self.insertion_plot.remove()
-        self.insertion_plot = self.server.gui.add_uplot(
-            data,
-            series,
-            title="overlap vs remaining travel",
-            aspect=1.6,
-            order=self.insertion_md.order + 0.01,
-        )
+        with self._insertion_box:  # (this thread's GUI elements go into the folder)
+            self.insertion_plot = self.server.gui.add_uplot(
+                data,
+                series,
+                title="overlap vs remaining travel",
+                scales={"x": {"time": False}},
+                axes=({"label": "remaining travel (mm)"}, {"label": "overlap (mm³)"}),
+                aspect=1.6,
+                order=self.insertion_md.order + 0.01,
+            )
 
     def _draw_insertion(self) -> None:
         """Bodies moved along their paths for the insertion slider (0 %: all outside, 100 %:
         all seated, one body after the other in their order) and the colliding samples."""
+        with self._draw_lock:
+            self._draw_insertion_now()
+
+    def _draw_insertion_now(self) -> None:
         prev = self.studio.last
         if prev is None or not prev.insertion:
             return
@@ -1025,7 +1134,7 @@ class StudioApp:
             old.remove()
         if len(pts):
             self._nodes["collide"] = self.server.scene.add_point_cloud(
-                "/collide", pts.astype(np.float32), COLLIDE_RGB, point_size=0.5
+                "/collide", pts.astype(np.float32), COLLIDE_RGB, point_size=1.0
             )
 
     def _play_insertion(self) -> None:
@@ -1071,13 +1180,16 @@ class StudioApp:
             else "\n\n(draft: porous bodies and evaluation follow when the control rests)"
         )
         self.results_md.content = "\n".join(rows) + f"\n\nnozzle {nozzle:g} mm" + note
-        if prev.evaluation:
+        if not prev.draft:
             self._draw_histogram(prev)
 
     def _draw_histogram(self, prev: Preview) -> None:
-        allv = np.concatenate(
-            [ev["pores"].effective_diameter_mm for ev in prev.evaluation.values()]
-        )
+        """The pore sizes of the porous bodies (none: no plot, not the last one's)."""
+        if self.hist_plot is not None:
+            self.hist_plot.remove()
+            self.hist_plot = None
+        pores = [ev["pores"].effective_diameter_mm for ev in prev.evaluation.values()]
+        allv = np.concatenate(pores) if pores else np.zeros(0)
         if len(allv) == 0:
             return
         edges = np.histogram_bin_edges(allv, bins=prev.recipe.evaluation.histogram_bins)
@@ -1097,15 +1209,16 @@ class StudioApp:
                 for b in prev.evaluation
             ),
         )
-        if self.hist_plot is not None:
-            self.hist_plot.remove()
-        self.hist_plot = self.server.gui.add_uplot(
-            (centers, *ys),
-            series,
-            title="effective pore diameter (count)",
-            aspect=1.6,
-            order=self.results_md.order + 0.01,
-        )
+        with self._results_tab:  # (this thread's GUI elements go into the tab)
+            self.hist_plot = self.server.gui.add_uplot(
+                (centers, *ys),
+                series,
+                title="effective pore diameter (count)",
+                scales={"x": {"time": False}},
+                axes=({"label": "pore Ø (mm)"}, {"label": "count"}),
+                aspect=1.6,
+                order=self.results_md.order + 0.01,
+            )
 
     # state → controls ------------------------------------------------------------------------
     def _sync_controls(self) -> None:
@@ -1113,11 +1226,20 @@ class StudioApp:
         r = self.studio.recipe
         self.flange_sel.options = self._flange_options(r)
         self.curve_sel.options = self._curve_options(r)
+        self.porous_body.options = r.bodies  # (body b only with its approach)
+        self.flange_body.options = r.bodies
         self.two.value = len(r.approach) == 2
         p = r.porous.get(self.porous_body.value)
         self.arch.value = SOLID if p is None else p.architecture
         self.use_target.value = p is not None and p.porosity is not None
         self.graded.value = p is not None and p.grading is not None
+        self.use_target.disabled = self.graded.disabled = p is None
+        i = self._curve_index()
+        n_points = len(r.guided.curves[i]) if i < len(r.guided.curves) else 0
+        self.point_sel.max = max(n_points - 1, 0)
+        self.point_sel.value = min(int(self.point_sel.value), max(n_points - 1, 0))
+        self.point_sel.disabled = n_points == 0
+        self.replace_line.disabled = self.delete_flange.disabled = not r.flange
         for b in self._bindings:
             key = b.key()
             b.handle.disabled = key is None or (
@@ -1148,6 +1270,14 @@ class StudioApp:
             md.content = f"**refused:** {_md(message)}" if message and g == group else ""
         if message and group not in self.refusal_md:
             self.status.content = f"**refused:** {_md(message)}"
+
+
+def _refusal_key(err: BonescaffoldError) -> str:
+    """The recipe key an engine refusal names: its own, else the one its message spells."""
+    if err.full_key:
+        return err.full_key
+    m = _KEY_IN_MESSAGE.search(str(err))
+    return m.group(1) if m else ""
 
 
 def _group_of(key: str) -> str:

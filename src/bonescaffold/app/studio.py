@@ -51,7 +51,8 @@ class Preview:
     evaluation: dict[str, dict] = field(default_factory=dict)
     checks: dict[str, dict] = field(default_factory=dict)
     stages: list[tuple[str, float]] = field(default_factory=list)  # what ran, seconds each
-    seconds: float = 0.0
+    seconds: float = 0.0  # the whole computation
+    solids_seconds: float = 0.0  # until the solid bodies were meshed (what the page shows first)
     complete: bool = False  # every step ran (not stopped by a newer edit or a refusal)
 
 
@@ -251,7 +252,7 @@ class Studio:
                 prev.plane = (bodies.plane.point.tolist(), bodies.plane.normal.tolist())
             for b in run.bodies:
                 prev.solids[b] = step(f"solid_mesh_{b}")
-            prev.seconds = time.perf_counter() - t0
+            prev.seconds = prev.solids_seconds = time.perf_counter() - t0
             if on_meshes is not None:
                 on_meshes(prev)
             for b, res in step("insertion").items():

@@ -1,0 +1,164 @@
+"""The studio's latency as the surgeon sees it, in headless Chromium (Playwright).
+
+For the demo recipe (the phantom, two bodies, porous) at each voxel size:
+
+- **first page**: from the server being up to the first frame painted after the bone's mesh
+  (375 k triangles) arrived in the browser, while the first design computes;
+- **edits**: from letting go of a control (its value entered) to the first frame painted
+  after the edited body's final mesh arrived; beside it the engine's own time to that mesh
+  and the time until the whole design (porous bodies, evaluation) is on screen, so that the
+  transport and drawing cost is visible.
+
+The browser marks every WebSocket message on arrival (``Date.now()``) and, for large ones
+(meshes), the end of the second animation frame after it, when three.js has drawn it. Times
+are medians over ``--reps`` edits, each with a different value.
+
+    .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+#: marks each message's arrival and, for a mesh-sized one, when the frame after it was drawn
+MARK_FRAMES = """
+(() => {
+  const Native = window.WebSocket;
+  window.__frames = [];
+  function Marked(...args) {
+    const ws = new Native(...args);
+    ws.addEventListener('message', (e) => {
+      const n = e.data.byteLength ?? e.data.size ?? e.data.length ?? 0;
+      const rec = [Date.now(), n, null];
+      window.__frames.push(rec);
+      if (n > 20000) requestAnimationFrame(() => requestAnimationFrame(() => { rec[2] = Date.now(); }));
+    });
+    return ws;
+  }
+  Marked.prototype = Native.prototype;
+  Object.assign(Marked, Native);
+  window.WebSocket = Marked;
+})();
+"""
+ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond, timeout: float, what: str) -> None:
+    t0 = time.time()
+    while not cond():
+        if time.time() - t0 > timeout:
+            raise SystemExit(f"bench_app: timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def _painted_after(page, t_ms: float, min_bytes: int) -> float | None:
+    """When (epoch ms) the first frame was drawn after a message of ``min_bytes`` or more
+    that arrived at or after ``t_ms``."""
+    for arrived, n, painted in page.evaluate("window.__frames"):
+        if arrived >= t_ms and n >= min_bytes and painted is not None:
+            return painted
+    return None
+
+
+def _number_box(page, aria_max: str, nth: int = 0):
+    thumb = page.locator(f'[role=slider][aria-valuemax="{aria_max}"]').nth(nth)
+    return thumb.locator(
+        "xpath=ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]"
+    ).first
+
+
+def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
+    from playwright.sync_api import sync_playwright
+
+    from bonescaffold.app.server import StudioApp
+    from bonescaffold.app.studio import Studio
+    from bonescaffold.workflow.demo import phantom_recipe
+    from bonescaffold.workflow.recipe import recipe_to_toml
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        (work / "demo.toml").write_text(recipe_to_toml(phantom_recipe(voxel=voxel)))
+        studio = Studio.open(work, "demo.toml")
+        app = StudioApp(studio, port=_free_port())
+        t_up = time.time() * 1000.0
+        try:
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=chromium, args=ARGS)
+                page = browser.new_page(viewport={"width": 1400, "height": 900})
+                page.add_init_script(MARK_FRAMES)
+                page.goto(app.url)
+                bone_bytes = 4 * studio.bone_view.n_faces * 3  # the faces alone
+                _wait(lambda: _painted_after(page, 0, bone_bytes) is not None, 120, "the bone")
+                first = _painted_after(page, 0, bone_bytes) - t_up
+                rows.append((voxel, "first page (bone drawn)", first / 1000.0, None, None))
+                _wait(lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design")
+                edits = {
+                    "approach angle (body a)": ("360", 0, "approach.0.angle_deg", 10.0),
+                    "flange width (flange 0)": ("30", 1, "flange.0.width", -0.5),
+                }
+                for name, (aria, nth, key, step) in edits.items():
+                    seen, engine, whole = [], [], []
+                    for rep in range(reps):
+                        box = _number_box(page, aria, nth)
+                        from bonescaffold.app.edits import get_key
+
+                        value = get_key(app.studio.recipe, key) + step * (1 + 0.1 * rep)
+                        box.fill(f"{value:.2f}")
+                        t0 = page.evaluate("Date.now()")
+                        n_events = len(app.events)
+                        box.press("Enter")
+                        _wait(
+                            lambda: app.studio.last is not None
+                            and abs(get_key(app.studio.last.recipe, key) - round(value, 2)) < 1e-9
+                            and app.worker.idle(0.01),
+                            600,
+                            name,
+                        )
+                        t_send = next(
+                            t * 1000.0 for t, what in app.events[n_events:] if what == "solids final"
+                        )
+                        _wait(lambda: _painted_after(page, t_send - 2, 20000) is not None, 30, "paint")
+                        seen.append((_painted_after(page, t_send - 2, 20000) - t0) / 1000.0)
+                        engine.append(app.studio.last.solids_seconds)
+                        whole.append(app.studio.last.seconds)
+                    rows.append((voxel, name, statistics.median(seen), statistics.median(engine),
+                                 statistics.median(whole)))  # fmt: skip
+                browser.close()
+        finally:
+            app.stop()
+    return rows
+
+
+def main() -> None:
+    import shutil
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--voxels", type=float, nargs="+", default=[0.3, 0.2])
+    ap.add_argument("--reps", type=int, default=3)
+    args = ap.parse_args()
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    rows = []
+    for v in args.voxels:
+        rows += bench_voxel(v, args.reps, chromium)
+    print("| voxel (mm) | what | on screen (s) | engine to the mesh (s) | whole design (s) |")
+    print("|---|---|---|---|---|")
+    for v, what, seen, engine, whole in rows:
+        e = "" if engine is None else f"{engine:.2f}"
+        w = "" if whole is None else f"{whole:.2f}"
+        print(f"| {v:g} | {what} | {seen:.2f} | {e} | {w} |")
+
+
+if __name__ == "__main__":
+    main()
