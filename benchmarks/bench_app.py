@@ -4,13 +4,16 @@ For the demo recipe (the phantom, two bodies, porous) at each voxel size:
 
 - **first page**: from the server being up to the first frame painted after the bone's mesh
   (375 k triangles) arrived in the browser, while the first design computes;
-- **edits**: from letting go of a control (its value entered) to the first frame painted
+- **edits**: from letting go of a control (its value typed into its number box, as
+  the page sees it)
+  to the first frame painted
   after the edited body's final mesh arrived; beside it the engine's own time to that mesh
   and the time until the whole design (porous bodies, evaluation) is on screen, so that the
   transport and drawing cost is visible.
 
-The browser marks every WebSocket message on arrival (``Date.now()``) and, for large ones
-(meshes), the end of the second animation frame after it, when three.js has drawn it. Times
+The page marks every mesh message on arrival (``Date.now()``, as viser's WebSocket worker
+hands it over) and the end of the second animation frame after it, when three.js has drawn
+it. Times
 are medians over ``--reps`` edits, each with a different value.
 
     .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3]
@@ -28,21 +31,28 @@ from pathlib import Path
 #: marks each message's arrival and, for a mesh-sized one, when the frame after it was drawn
 MARK_FRAMES = """
 (() => {
-  const Native = window.WebSocket;
+  // viser receives its WebSocket in a worker, which posts the decoded messages to the page
+  const Native = window.Worker;
   window.__frames = [];
-  function Marked(...args) {
-    const ws = new Native(...args);
-    ws.addEventListener('message', (e) => {
-      const n = e.data.byteLength ?? e.data.size ?? e.data.length ?? 0;
-      const rec = [Date.now(), n, null];
-      window.__frames.push(rec);
-      if (n > 20000) requestAnimationFrame(() => requestAnimationFrame(() => { rec[2] = Date.now(); }));
+  window.Worker = function(...args) {
+    const w = new Native(...args);
+    w.addEventListener('message', (e) => {
+      for (const m of (e.data && e.data.messages) || []) {
+        if (!m || !m.type || !String(m.type).includes('Mesh')) continue;
+        const rec = [Date.now(), String(m.name || ''), null];
+        window.__frames.push(rec);
+        requestAnimationFrame(() => requestAnimationFrame(() => { rec[2] = Date.now(); }));
+      }
     });
-    return ws;
-  }
-  Marked.prototype = Native.prototype;
-  Object.assign(Marked, Native);
-  window.WebSocket = Marked;
+    return w;
+  };
+  window.Worker.prototype = Native.prototype;
+  // the moment a value is let go of: typed into a control's number box (or Enter there)
+  window.__released = [];
+  window.addEventListener('input', () => window.__released.push(Date.now()), true);
+  window.addEventListener('keydown', (e) => {
+    if (e.key === 'Enter') window.__released.push(Date.now());
+  }, true);
 })();
 """
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader"]
@@ -62,11 +72,11 @@ def _wait(cond, timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def _painted_after(page, t_ms: float, min_bytes: int) -> float | None:
-    """When (epoch ms) the first frame was drawn after a message of ``min_bytes`` or more
-    that arrived at or after ``t_ms``."""
-    for arrived, n, painted in page.evaluate("window.__frames"):
-        if arrived >= t_ms and n >= min_bytes and painted is not None:
+def _painted_after(page, t_ms: float, node: str) -> float | None:
+    """When (epoch ms) the frame was drawn that first showed a mesh for scene node ``node``
+    (``/bone``, ``/solid/a``, …) received at or after ``t_ms``."""
+    for arrived, name, painted in page.evaluate("window.__frames"):
+        if arrived >= t_ms and name == node and painted is not None:
             return painted
     return None
 
@@ -76,6 +86,36 @@ def _number_box(page, aria_max: str, nth: int = 0):
     return thumb.locator(
         "xpath=ancestor::div[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]"
     ).first
+
+
+def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
+    """One edit entered in a control's number box: (seconds until on screen, the engine's
+    seconds to the mesh, seconds to the whole design)."""
+    from bonescaffold.app.edits import get_key
+
+    box = _number_box(page, aria, nth)
+    value = round(get_key(app.studio.recipe, key) + step, 2)  # a multiple of the control's step
+    n_events = len(app.events)
+    n_released = page.evaluate("window.__released.length")
+    box.fill(f"{value:.2f}", force=True)
+    box.press("Enter")
+    t0 = page.evaluate(f"window.__released[{n_released}]")
+
+    def done() -> bool:
+        last = app.studio.last
+        return last is not None and not last.draft and abs(get_key(last.recipe, key) - value) < 1e-9
+
+    _wait(lambda: done() and app.worker.idle(0.01), 600, key)
+    t_send = next(t * 1000.0 for t, what in app.events[n_events:] if what == "solids final")
+    _wait(lambda: _painted_after(page, t_send - 2, "/solid/a") is not None, 30, "the paint")
+    painted = _painted_after(page, t_send - 2, "/solid/a")
+    t_edit = next(t * 1000.0 for t, what in app.events[n_events:] if what == f"edit {key}")
+    print(
+        f"  {key}: page→server {t_edit - t0:.0f} ms, server→sent {t_send - t_edit:.0f} ms, "
+        f"sent→painted {painted - t_send:.0f} ms",
+        flush=True,
+    )
+    return (painted - t0) / 1000.0, app.studio.last.solids_seconds, app.studio.last.seconds
 
 
 def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
@@ -99,42 +139,25 @@ def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
                 page = browser.new_page(viewport={"width": 1400, "height": 900})
                 page.add_init_script(MARK_FRAMES)
                 page.goto(app.url)
-                bone_bytes = 4 * studio.bone_view.n_faces * 3  # the faces alone
-                _wait(lambda: _painted_after(page, 0, bone_bytes) is not None, 120, "the bone")
-                first = _painted_after(page, 0, bone_bytes) - t_up
+                _wait(lambda: _painted_after(page, 0, "/bone") is not None, 120, "the bone")
+                first = _painted_after(page, 0, "/bone") - t_up
                 rows.append((voxel, "first page (bone drawn)", first / 1000.0, None, None))
-                _wait(lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design")
+                _wait(
+                    lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design"
+                )
                 edits = {
                     "approach angle (body a)": ("360", 0, "approach.0.angle_deg", 10.0),
                     "flange width (flange 0)": ("30", 1, "flange.0.width", -0.5),
                 }
                 for name, (aria, nth, key, step) in edits.items():
                     seen, engine, whole = [], [], []
-                    for rep in range(reps):
-                        box = _number_box(page, aria, nth)
-                        from bonescaffold.app.edits import get_key
-
-                        value = get_key(app.studio.recipe, key) + step * (1 + 0.1 * rep)
-                        box.fill(f"{value:.2f}")
-                        t0 = page.evaluate("Date.now()")
-                        n_events = len(app.events)
-                        box.press("Enter")
-                        _wait(
-                            lambda: app.studio.last is not None
-                            and abs(get_key(app.studio.last.recipe, key) - round(value, 2)) < 1e-9
-                            and app.worker.idle(0.01),
-                            600,
-                            name,
-                        )
-                        t_send = next(
-                            t * 1000.0 for t, what in app.events[n_events:] if what == "solids final"
-                        )
-                        _wait(lambda: _painted_after(page, t_send - 2, 20000) is not None, 30, "paint")
-                        seen.append((_painted_after(page, t_send - 2, 20000) - t0) / 1000.0)
-                        engine.append(app.studio.last.solids_seconds)
-                        whole.append(app.studio.last.seconds)
-                    rows.append((voxel, name, statistics.median(seen), statistics.median(engine),
-                                 statistics.median(whole)))  # fmt: skip
+                    for _ in range(reps):
+                        seen_s, engine_s, whole_s = _one_edit(app, page, aria, nth, key, step)
+                        seen.append(seen_s)
+                        engine.append(engine_s)
+                        whole.append(whole_s)
+                    med = statistics.median
+                    rows.append((voxel, name, med(seen), med(engine), med(whole)))
                 browser.close()
         finally:
             app.stop()

@@ -89,6 +89,13 @@ class StudioApp:
         self.worker = LatestWins(on_error=self._job_failed)
         self._lock = threading.RLock()  # the studio's recipe/history between GUI threads
         self._timer: threading.Timer | None = None
+        #: per recipe key: the engine's seconds to the meshes after its last final edit; a
+        #: key whose edits take less than ``live_s`` is previewed at the recipe's voxel
+        #: while its control moves (a draft would not be sooner on screen)
+        self._cost: dict[str, float] = {}
+        self.live_s = 0.3
+        self._edited: str | None = None  # the key of the last edit
+        self._draft_waits = False  # a draft was queued: the final design follows at rest
         self._bindings: list[Binding] = []
         self._nodes: dict[str, Any] = {}
         self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
@@ -472,6 +479,7 @@ class StudioApp:
 
     def edit(self, key: str, value, *, dragging: bool = False, label: str | None = None) -> bool:
         """Apply one edit from the page; False (and the refusal shown) when it is refused."""
+        self.events.append((time.time(), f"edit {key}"))
         with self._lock:
             try:
                 self.studio.edit(key, value, label, dragging=dragging)
@@ -480,13 +488,16 @@ class StudioApp:
                 self._sync_controls()
                 return False
         self._show_refusal(None, "")
+        self._edited = key
         self._after_edit(dragging)
         return True
 
     def _after_edit(self, dragging: bool) -> None:
         self._sync_history()
         if dragging:
-            self.recompute(draft=True)
+            live = self._cost.get(self._edited or "", float("inf")) <= self.live_s
+            self._draft_waits = not live
+            self.recompute(draft=not live)
             if self._timer is not None:
                 self._timer.cancel()
             self._timer = threading.Timer(self.settle_s, self._settled)
@@ -498,7 +509,9 @@ class StudioApp:
     def _settled(self) -> None:
         with self._lock:
             self.studio.end_gesture()
-        self.recompute(draft=False)
+        if self._draft_waits:
+            self._draft_waits = False
+            self.recompute(draft=False)
 
     def _undo_redo(self, fn, event) -> None:
         with self._lock:
@@ -811,17 +824,21 @@ class StudioApp:
     # computing -----------------------------------------------------------------------------
     def recompute(self, *, draft: bool) -> None:
         with self._lock:
-            recipe, studio = self.studio.recipe, self.studio
-        self.worker.submit(lambda superseded: self._job(studio, recipe, draft, superseded))
+            recipe, studio, key = self.studio.recipe, self.studio, self._edited
+        self.worker.submit(lambda superseded: self._job(studio, recipe, draft, superseded, key))
 
-    def _job(self, studio: Studio, recipe, draft: bool, superseded) -> None:
+    def _job(self, studio: Studio, recipe, draft: bool, superseded, key: str | None = None) -> None:
         """One engine job: the design of ``recipe``, then the outputs if they were asked for
         (a draft leaves them to the final design that follows it)."""
-        self._compute(studio, recipe, draft, superseded)
+        self._compute(studio, recipe, draft, superseded, key)
         if not draft and studio is self.studio and not superseded():
             self._write_outputs()
+        if not draft and studio is self.studio and not superseded():
+            studio.warm_draft(recipe, superseded)
 
-    def _compute(self, studio: Studio, recipe, draft: bool, superseded) -> None:
+    def _compute(
+        self, studio: Studio, recipe, draft: bool, superseded, key: str | None = None
+    ) -> None:
         t0 = time.perf_counter()
         voxel = studio.draft_voxel if draft and studio.draft_voxel > recipe.voxel else recipe.voxel
 
@@ -851,6 +868,8 @@ class StudioApp:
             return
         if studio is not self.studio:
             return
+        if key is not None and not prev.draft and prev.stages:
+            self._cost[key] = prev.solids_seconds
         ran = sorted(prev.stages, key=lambda s: -s[1])[:4]
         self.status.content = (
             f"**{'draft' if prev.draft else 'design'}** at {prev.voxel:g} mm: "
@@ -901,7 +920,7 @@ class StudioApp:
                 if node is not None:
                     node.remove()
         self.last_drawn = time.time()
-        self.events.append((self.last_drawn, "meshes drawn"))
+        self.events.append((self.last_drawn, f"solids {'draft' if prev.draft else 'final'}"))
 
     def _draw_porous(self, prev: Preview) -> None:
         if prev.draft:

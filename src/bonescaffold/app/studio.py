@@ -101,6 +101,7 @@ class Studio:
         self.last: Preview | None = None
         self._wf: Workflow | None = None
         self._gesture: str | None = None  # the key of the control being dragged
+        self._draft_warm = False  # the draft voxel's upstream stages are cached
         self.bone, self.labels = _bone_surface(recipe)
         self.picker = RayPicker(self.bone)
         self.bone_view = display_mesh(self.bone)
@@ -278,6 +279,23 @@ class Studio:
         self.refusal = None
         self.last = prev
         return prev
+
+    def warm_draft(self, recipe: Recipe, superseded: Callable[[], bool] = lambda: False) -> bool:
+        """Compute ``recipe``'s draft once, unseen, so that the first drag of a control finds
+        the draft voxel's bone and cavity fill ready; True when it ran to the end. Stops
+        between stages when ``superseded()``; a refusal is left to the real computation."""
+        if self._draft_warm or not self.draft_voxel > recipe.voxel:
+            return False
+        g = self.workflow(with_voxel(recipe, self.draft_voxel)).graph
+        try:
+            for b in recipe.bodies:
+                if superseded():
+                    return False
+                g.get(f"solid_mesh_{b}")
+        except BonescaffoldError:
+            return False
+        self._draft_warm = True
+        return True
 
     def colliding_points(self, body: str, travel_mm: float, max_points: int = 20_000) -> np.ndarray:
         """Where ``body``, ``travel_mm`` short of its seat on its way in, overlaps the bone or
