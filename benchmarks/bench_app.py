@@ -89,8 +89,10 @@ def _number_box(page, aria_max: str, nth: int = 0):
 
 
 def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
-    """One edit entered in a control's number box: (seconds until on screen, the engine's
-    seconds to the mesh, seconds to the whole design)."""
+    """One edit entered in a control's number box, in seconds: until on screen (``seen``),
+    from the edit's arrival at the server to the body's mesh sent (``server``: the draft, the
+    rest, the design), from sent to painted (``paint``), the engine's own time to the mesh
+    (``engine``) and to the whole design (``whole``)."""
     from bonescaffold.app.edits import get_key
 
     box = _number_box(page, aria, nth)
@@ -141,7 +143,7 @@ def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
                 page.goto(app.url)
                 _wait(lambda: _painted_after(page, 0, "/bone") is not None, 120, "the bone")
                 first = _painted_after(page, 0, "/bone") - t_up
-                rows.append((voxel, "first page (bone drawn)", first / 1000.0, None, None))
+                rows.append((voxel, "first page (bone drawn)", {"seen": first / 1000.0}))
                 _wait(
                     lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design"
                 )
@@ -150,14 +152,9 @@ def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
                     "flange width (flange 0)": ("30", 1, "flange.0.width", -0.5),
                 }
                 for name, (aria, nth, key, step) in edits.items():
-                    seen, engine, whole = [], [], []
-                    for _ in range(reps):
-                        seen_s, engine_s, whole_s = _one_edit(app, page, aria, nth, key, step)
-                        seen.append(seen_s)
-                        engine.append(engine_s)
-                        whole.append(whole_s)
-                    med = statistics.median
-                    rows.append((voxel, name, med(seen), med(engine), med(whole)))
+                    runs = [_one_edit(app, page, aria, nth, key, step) for _ in range(reps)]
+                    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+                    rows.append((voxel, name, med))
                 browser.close()
         finally:
             app.stop()
@@ -175,12 +172,16 @@ def main() -> None:
     rows = []
     for v in args.voxels:
         rows += bench_voxel(v, args.reps, chromium)
-    print("| voxel (mm) | what | on screen (s) | engine to the mesh (s) | whole design (s) |")
-    print("|---|---|---|---|---|")
-    for v, what, seen, engine, whole in rows:
-        e = "" if engine is None else f"{engine:.2f}"
-        w = "" if whole is None else f"{whole:.2f}"
-        print(f"| {v:g} | {what} | {seen:.2f} | {e} | {w} |")
+    print(
+        "| voxel (mm) | what | on screen (s) | at the server: edit → mesh sent (s) "
+        "| sent → painted (s) | engine to the mesh (s) | whole design (s) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for v, what, m in rows:
+        cells = [
+            f"{m[k]:.2f}" if k in m else "" for k in ("seen", "server", "paint", "engine", "whole")
+        ]
+        print(f"| {v:g} | {what} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -258,7 +258,9 @@ def cmd_app(args: argparse.Namespace) -> int:
             f"{workdir}) to every machine that can reach this one; it has no login",
             file=sys.stderr,
         )
-    studio = Studio.open(workdir, name, label=args.label, draft_voxel=args.draft_voxel)
+    studio = Studio.open(
+        workdir, name, label=args.label, threshold=args.threshold, draft_voxel=args.draft_voxel
+    )
     app = StudioApp(studio, host=args.host, port=args.port)
 
     def stop(signum, frame):  # SIGTERM ends the app as Ctrl-C does
@@ -367,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the only folder the page may read and write (default: the input's folder)",
     )  # fmt: skip
     s.add_argument("--label", type=int, default=None, help="the bone's label in a label volume")
+    s.add_argument("--threshold", type=float, default=None, help="CT: bone from this HU up")
     s.add_argument(
         "--draft-voxel", type=_positive_float, default=0.4,
         help="voxel (mm) of the preview while a control moves",

@@ -337,6 +337,7 @@ class StudioApp:
         with tabs.add_tab("Case"):
             self.entries = gui.add_dropdown("open", self._entry_options())
             self.label_no = gui.add_number("label (volumes)", 0, min=0, step=1)
+            self.threshold = gui.add_number("CT threshold (HU; 0: none)", 0, step=10)
             op = gui.add_button("Open")
             op.on_click(lambda e: self._open_entry())
             up = gui.add_upload_button("Upload a bone or recipe")
@@ -743,12 +744,14 @@ class StudioApp:
     def _open_entry(self) -> None:
         name = self.entries.value
         label = int(self.label_no.value) or None
+        threshold = float(self.threshold.value) or None
         self.case_md.content = f"opening `{name}` …"
         try:
             new = Studio.open(
                 self.studio.workdir,
                 None if name == "phantom" else name,
                 label=label,
+                threshold=threshold,
                 cache_dir=self.studio.cache_dir,
                 draft_voxel=self.studio.draft_voxel,
             )

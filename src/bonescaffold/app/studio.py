@@ -109,10 +109,17 @@ class Studio:
     # opening ---------------------------------------------------------------------------
     @classmethod
     def open(
-        cls, workdir: Path, name: str | None = None, *, label: int | None = None, **kw
+        cls,
+        workdir: Path,
+        name: str | None = None,
+        *,
+        label: int | None = None,
+        threshold: float | None = None,
+        **kw,
     ) -> Studio:
         """A studio on an entry of ``workdir``: a recipe (``.toml``), a bone mesh, a label
-        volume or DICOM folder (``label``: the bone's label; default all non-zero), or the
+        volume or DICOM folder (``label``: the bone's label, default all non-zero; or
+        ``threshold``: bone from this intensity up, e.g. 250 HU for a CT series), or the
         phantom (``name`` None)."""
         workdir = Path(workdir).resolve()
         if name is None:
@@ -137,6 +144,8 @@ class Studio:
             spec = {"volume": str(path)}
             if label is not None:
                 spec["labels"] = [int(label)]
+            if threshold is not None:
+                spec["threshold"] = float(threshold)
             surface = _volume_surface(spec)
             data = {"input": spec, "roi": default_roi(surface.vertices)}
             return cls(Recipe.model_validate(data), workdir, **kw)
@@ -423,14 +432,11 @@ def _volume_surface(spec: dict) -> Mesh:
 
 
 def _labels_of(path: str) -> list[int]:
-    from ..design.label_volume import read_label_image
+    """The labels of a label map (at most 256), or [] for an intensity image (CT)."""
+    from ..design.label_volume import looks_like_intensities, read_label_image
 
     img = read_label_image(path)
-    if img.intensities:
+    if img.intensities or looks_like_intensities(img.data):
         return []
-    vals = (
-        np.unique(img.data[np.isfinite(img.data)])
-        if img.data.dtype.kind == "f"
-        else np.unique(img.data)
-    )
-    return [int(v) for v in vals if v != 0][:256]
+    data = img.data[np.isfinite(img.data)] if img.data.dtype.kind == "f" else img.data
+    return [int(v) for v in np.unique(data) if v != 0][:256]

@@ -450,7 +450,7 @@ def inside_mask(
     if threshold is not None:
         return _threshold_mask(img, threshold)
     if labels is None:
-        if img.intensities or _looks_like_intensities(data):
+        if img.intensities or looks_like_intensities(data):
             lo, hi = np.nanmin(data), np.nanmax(data)
             raise ParameterError(
                 f"an intensity image (values {lo:g} to {hi:g}), not a label map: pass "
@@ -490,7 +490,7 @@ def _label_list(labels: int | Sequence[int]) -> list[float]:
     return [float(v) for v in vals]
 
 
-def _looks_like_intensities(data: np.ndarray) -> bool:
+def looks_like_intensities(data: np.ndarray) -> bool:
     """Label maps are non-negative integers; CT (HU) has negatives and often fractions."""
     if np.issubdtype(data.dtype, np.integer):
         return bool(data.min() < 0)
