@@ -86,6 +86,8 @@ class StudioApp:
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.server.scene.set_up_direction("+z")
+        # shadows cost a second render pass per frame and say nothing about the fit
+        self.server.scene.configure_default_lights(cast_shadow=False)
         self.worker = LatestWins(on_error=self._job_failed)
         self._lock = threading.RLock()  # the studio's recipe/history between GUI threads
         self._timer: threading.Timer | None = None
