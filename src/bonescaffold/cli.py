@@ -152,9 +152,21 @@ def cmd_porous(args: argparse.Namespace) -> int:
             strut_diameter=args.strut_diameter,
             thickness=args.thickness,
             porosity=args.porosity,
-            n_random=args.n_random,
             n_surface=args.n_surface,
             seed=args.seed,
+            # only the keys given: n_random's default must not count as a way of giving it
+            **{
+                k: v
+                for k, v in (
+                    ("n_random", args.n_random),
+                    ("pore_diameter", args.pore_diameter),
+                    ("pore_diameter_definition", args.pore_diameter_definition),
+                    ("seeds_per_cm3", args.seeds_per_cm3),
+                    ("seed_spacing_mm", args.seed_spacing),
+                    ("min_feature_mm", args.min_feature),
+                )
+                if v is not None
+            },
         )
     except ValidationError as exc:
         e = exc.errors()[0]
@@ -189,13 +201,27 @@ def cmd_porous(args: argparse.Namespace) -> int:
         "dropped_fragments": res.dropped_fragments,
         "printability": report.to_dict(),
     }
+    if res.solved:
+        doc["solved"] = res.solved
+    if params.pore_diameter is not None:
+        doc["achieved"] = res.achieved
     if args.json:
         print(json.dumps(doc, indent=2, sort_keys=True))
     else:
         print(
             f"wrote {args.output}: {args.architecture}, porosity {res.porosity:.1%}, "
             f"{params.size_name.replace('_', ' ')} {res.size_mm:.3g} mm, "
-            f"{out.n_faces:,} triangles, printable"
+            + "".join(
+                f"{k.replace('_', ' ')} {v:.4g}, "
+                for k, v in res.solved.items()
+                if k != params.size_name
+            )  # fmt: skip
+            + (
+                f"mean pore diameter {res.achieved['pore_diameter_mm']:.3g} mm, "
+                if "pore_diameter_mm" in res.achieved
+                else ""
+            )
+            + f"{out.n_faces:,} triangles, printable"
         )
     return 0
 
@@ -324,7 +350,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--strut-diameter", type=float, default=None, help="mm (voronoi, lattices)")
     s.add_argument("--thickness", type=float, default=None, help="sheet wall, mm (TPMS)")
     s.add_argument("--porosity", type=float, default=None, help="target 0..1 instead of a size")
-    s.add_argument("--n-random", type=int, default=600, help="voronoi random seeds")
+    s.add_argument(
+        "--pore-diameter",
+        type=float,
+        default=None,
+        help="target mean pore diameter, mm (solves the cell size / seed density)",
+    )
+    s.add_argument(
+        "--pore-diameter-definition",
+        default=None,
+        choices=["effective", "inscribed"],
+        help="equal-volume (default) or inscribed",
+    )
+    s.add_argument("--n-random", type=int, default=None, help="voronoi random seeds (600)")
+    s.add_argument(
+        "--seeds-per-cm3",
+        type=float,
+        default=None,
+        help="voronoi random seeds per cm^3 of the body's box (instead of --n-random)",
+    )
+    s.add_argument(
+        "--seed-spacing",
+        type=float,
+        default=None,
+        help="voronoi mean random seed spacing, mm (instead of --n-random)",
+    )
+    s.add_argument(
+        "--min-feature", type=float, default=None, help="thinnest printable strut/wall, mm (0.4)"
+    )
     s.add_argument("--n-surface", type=int, default=600, help="voronoi surface seeds")
     s.add_argument("--seed", type=int, default=0, help="voronoi random seed")
     s.add_argument("--flanges", type=Path, default=None, help="mesh of the regions kept solid")

@@ -166,6 +166,30 @@ def test_architecture_switches_enable_the_right_controls(app):
     assert app.studio.refusal is None
 
 
+def test_pore_diameter_target_replaces_the_given_cell_and_back(app):
+    _from_browser(app.porous_body, "a")
+    _from_browser(app.arch, "gyroid")
+    assert not app.use_pore.disabled
+    _from_browser(app.use_pore, True)
+    p = app.studio.recipe.porous["a"]
+    assert p.pore_diameter == 4.0 and p.cell_size is None and p.thickness is not None
+    assert _control(app, "cell size (mm)").disabled
+    assert not _control(app, "pore Ø target (mm)").disabled
+    _from_browser(app.use_pore, False)
+    p = app.studio.recipe.porous["a"]
+    assert p.pore_diameter is None and p.cell_size is not None
+    _from_browser(app.arch, "voronoi")
+    _from_browser(app.use_pore, True)
+    p = app.studio.recipe.porous["a"]
+    assert p.pore_diameter == 4.0 and p.n_random is None
+    assert _control(app, "seeds inside").disabled
+    _from_browser(app.use_pore, False)
+    assert app.studio.recipe.porous["a"].n_random == 600
+    _from_browser(app.arch, "none (solid)")
+    assert app.use_pore.disabled
+    _settle(app)
+
+
 def _ray_at(point, direction=(1.0, 0.0, 0.0)):
     d = np.asarray(direction, dtype=np.float64)
     d /= np.linalg.norm(d)

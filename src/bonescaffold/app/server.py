@@ -280,6 +280,16 @@ class StudioApp:
             )
             self.use_target = gui.add_checkbox("solve the size for the porosity target", False)
             self.use_target.on_update(self._on_target_toggle)
+            self.use_pore = gui.add_checkbox("solve the cell (seed spacing) for a pore Ø", False)
+            self.use_pore.on_update(self._on_pore_toggle)
+            self._slider(
+                pk("pore_diameter"),
+                "pore Ø target (mm)",
+                0.5,
+                12.0,
+                0.1,
+                self._porous_read("pore_diameter", 4.0),
+            )
             self._number(
                 pk("n_random"), "seeds inside", 0, 20000, 50, self._porous_read("n_random", 600)
             )
@@ -422,11 +432,11 @@ class StudioApp:
                     if p.grading is not None or p.porosity is not None
                     else f"porous.{b}.{p.size_name}"
                 )
-            if name == "porosity":
-                return f"porous.{b}.porosity" if p.porosity is not None else None
             if name in ("n_random", "n_surface", "seed") and p.architecture != "voronoi":
                 return None
-            if name == "cell_size" and p.architecture == "voronoi":
+            if name in ("porosity", "pore_diameter", "n_random"):  # only when given
+                return f"porous.{b}.{name}" if getattr(p, name) is not None else None
+            if name == "cell_size" and (p.architecture == "voronoi" or p.pore_diameter):
                 return None
             return f"porous.{b}.{name}"
 
@@ -654,6 +664,37 @@ class StudioApp:
         )
         self._sync_controls()
 
+    def _on_pore_toggle(self, event) -> None:
+        """A pore-diameter target solves the cell size (the seed spacing for Voronoi) in
+        place of the one given; off again, the cell (seed count) is given."""
+        if event.client is None:
+            return
+        b = self.porous_body.value
+        p = self.studio.recipe.porous.get(b)
+        if p is None:
+            self._sync_controls()
+            return
+        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+        d.pop("grading", None)
+        if p.grading is not None:
+            d[p.size_name] = self._resolvable(1.0)
+        voronoi = p.architecture == "voronoi"
+        if self.use_pore.value:
+            for k in ("cell_size", "n_random", "seeds_per_cm3", "seed_spacing_mm"):
+                d.pop(k, None)
+            d["pore_diameter"] = 4.0
+        else:
+            d.pop("pore_diameter", None)
+            d.pop("pore_diameter_definition", None)
+            if voronoi:
+                d["n_random"] = NEW_POROUS["voronoi"]["n_random"]
+            else:
+                family = "tpms" if p.architecture in TPMS else "lattice"
+                d["cell_size"] = NEW_POROUS[family]["cell_size"]
+        on = self.use_pore.value
+        self.edit(f"porous.{b}", d, label=f"body {b}: " + ("pore Ø target" if on else "cell given"))
+        self._sync_controls()
+
     def _on_grading_toggle(self, event) -> None:
         if event.client is None:
             return
@@ -662,10 +703,17 @@ class StudioApp:
         if p is None:
             self._sync_controls()
             return
-        d = p.model_dump(mode="json")
+        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
         if self.graded.value:
             d.pop(p.size_name, None)
             d.pop("porosity", None)
+            if d.pop("pore_diameter", None) is not None:  # the cell is given again
+                d.pop("pore_diameter_definition", None)
+                if p.architecture == "voronoi":
+                    d["n_random"] = NEW_POROUS["voronoi"]["n_random"]
+                else:
+                    family = "tpms" if p.architecture in TPMS else "lattice"
+                    d["cell_size"] = NEW_POROUS[family]["cell_size"]
             far = self._resolvable(NEW_GRADING["far"])
             at_bone = max(self._resolvable(NEW_GRADING["at_bone"]), 1.5 * far)
             d["grading"] = {**NEW_GRADING, "at_bone": round(at_bone, 2), "far": far}
@@ -1257,7 +1305,9 @@ class StudioApp:
         self.arch.value = SOLID if p is None else p.architecture
         self.use_target.value = p is not None and p.porosity is not None
         self.graded.value = p is not None and p.grading is not None
+        self.use_pore.value = p is not None and p.pore_diameter is not None
         self.use_target.disabled = self.graded.disabled = p is None
+        self.use_pore.disabled = p is None or p.grading is not None
         i = self._curve_index()
         n_points = len(r.guided.curves[i]) if i < len(r.guided.curves) else 0
         self.point_sel.max = max(n_points - 1, 0)
