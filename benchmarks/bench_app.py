@@ -112,12 +112,14 @@ def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
     _wait(lambda: _painted_after(page, t_send - 2, "/solid/a") is not None, 30, "the paint")
     painted = _painted_after(page, t_send - 2, "/solid/a")
     t_edit = next(t * 1000.0 for t, what in app.events[n_events:] if what == f"edit {key}")
-    print(
-        f"  {key}: page→server {t_edit - t0:.0f} ms, server→sent {t_send - t_edit:.0f} ms, "
-        f"sent→painted {painted - t_send:.0f} ms",
-        flush=True,
-    )
-    return (painted - t0) / 1000.0, app.studio.last.solids_seconds, app.studio.last.seconds
+    last = app.studio.last
+    return {
+        "seen": (painted - t0) / 1000.0,
+        "server": (t_send - t_edit) / 1000.0,
+        "paint": (painted - t_send) / 1000.0,
+        "engine": last.solids_seconds,
+        "whole": last.seconds,
+    }
 
 
 def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
