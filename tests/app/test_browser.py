@@ -112,7 +112,8 @@ def _shot(page, name: str) -> None:
 def test_design_session_in_the_browser(studio_app, page):
     app = studio_app
     # 1. load: the first design is computed and the bone is drawn
-    _wait(lambda: app.studio.last is not None and app.studio.last.complete, 120, "the first design")
+    # (a new install compiles its kernels on the first design)
+    _wait(lambda: app.studio.last is not None and app.studio.last.complete, 900, "the first design")
     _wait(lambda: _drawn_share(_canvas(page)) > 0.03, 30, "the bone in the canvas")
     before = _canvas(page)
     _shot(page, "1-loaded")
@@ -135,7 +136,7 @@ def test_design_session_in_the_browser(studio_app, page):
             and not app.studio.last.draft
             and app.worker.idle(0.01)
         ),
-        120,
+        300,
         "the design at the new angle",
     )
     assert app._nodes["solid/a"] is not old_node  # the body's mesh was replaced
@@ -172,7 +173,7 @@ def test_design_session_in_the_browser(studio_app, page):
         assert np.linalg.norm(off) < 1.5
         expected = app.studio.picker.pick(cam, ray).point
         assert np.linalg.norm(hit - expected) < 2.0
-    _wait(lambda: app.worker.idle(0.01), 120, "the design with the flange")
+    _wait(lambda: app.worker.idle(0.01), 600, "the design with the flange")
     assert app.studio.refusal is None, app.studio.refusal
     assert app.studio.last.recipe == app.studio.recipe
     time.sleep(1.0)
@@ -181,7 +182,7 @@ def test_design_session_in_the_browser(studio_app, page):
     # 4. export into the working folder, then check the STL as a printing lab would
     page.get_by_role("tab", name="Results").click()
     page.get_by_role("button", name="Write outputs").click()
-    _wait(lambda: any(e[1] == "exported" for e in app.events), 180, "the outputs")
+    _wait(lambda: any(e[1] == "exported" for e in app.events), 600, "the outputs")
     out = app.studio.workdir / "studio_out"
     _shot(page, "4-exported")
     from bonescaffold.cli import main

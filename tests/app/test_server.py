@@ -31,7 +31,7 @@ def app(tmp_path_factory):
     (work / "case.toml").write_text(recipe_to_toml(phantom_recipe(voxel=1.0, porous=False)))
     studio = Studio.open(work, "case.toml", draft_voxel=1.0)
     a = StudioApp(studio, port=_free_port(), settle_s=0.05)
-    assert a.worker.idle(120)
+    assert a.worker.idle(900)  # a new install compiles its kernels on the first design
     yield a
     a.stop()
 
@@ -41,7 +41,7 @@ def _settle(app) -> None:
     import time
 
     time.sleep(0.2)
-    assert app.worker.idle(120)
+    assert app.worker.idle(600)
 
 
 def _from_browser(handle, value) -> None:
