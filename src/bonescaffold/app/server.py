@@ -678,19 +678,12 @@ class StudioApp:
         d.pop("grading", None)
         if p.grading is not None:
             d[p.size_name] = self._resolvable(1.0)
-        voronoi = p.architecture == "voronoi"
         if self.use_pore.value:
             for k in ("cell_size", "n_random", "seeds_per_cm3", "seed_spacing_mm"):
                 d.pop(k, None)
             d["pore_diameter"] = 4.0
         else:
-            d.pop("pore_diameter", None)
-            d.pop("pore_diameter_definition", None)
-            if voronoi:
-                d["n_random"] = NEW_POROUS["voronoi"]["n_random"]
-            else:
-                family = "tpms" if p.architecture in TPMS else "lattice"
-                d["cell_size"] = NEW_POROUS[family]["cell_size"]
+            _give_the_cell(d, p)
         on = self.use_pore.value
         self.edit(f"porous.{b}", d, label=f"body {b}: " + ("pore Ø target" if on else "cell given"))
         self._sync_controls()
@@ -707,13 +700,8 @@ class StudioApp:
         if self.graded.value:
             d.pop(p.size_name, None)
             d.pop("porosity", None)
-            if d.pop("pore_diameter", None) is not None:  # the cell is given again
-                d.pop("pore_diameter_definition", None)
-                if p.architecture == "voronoi":
-                    d["n_random"] = NEW_POROUS["voronoi"]["n_random"]
-                else:
-                    family = "tpms" if p.architecture in TPMS else "lattice"
-                    d["cell_size"] = NEW_POROUS[family]["cell_size"]
+            if p.pore_diameter is not None:
+                _give_the_cell(d, p)
             far = self._resolvable(NEW_GRADING["far"])
             at_bone = max(self._resolvable(NEW_GRADING["at_bone"]), 1.5 * far)
             d["grading"] = {**NEW_GRADING, "at_bone": round(at_bone, 2), "far": far}
@@ -1352,6 +1340,18 @@ def _refusal_key(err: BonescaffoldError) -> str:
         return err.full_key
     m = _KEY_IN_MESSAGE.search(str(err))
     return m.group(1) if m else ""
+
+
+def _give_the_cell(d: dict, p) -> None:
+    """``d`` (a porous table of architecture ``p``) without its pore-diameter target and with
+    the cell given again: the starting cell size, or seed count for Voronoi."""
+    d.pop("pore_diameter", None)
+    d.pop("pore_diameter_definition", None)
+    if p.architecture == "voronoi":
+        d["n_random"] = NEW_POROUS["voronoi"]["n_random"]
+    else:
+        family = "tpms" if p.architecture in TPMS else "lattice"
+        d["cell_size"] = NEW_POROUS[family]["cell_size"]
 
 
 def _group_of(key: str) -> str:

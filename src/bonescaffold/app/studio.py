@@ -90,6 +90,7 @@ class Studio:
         source: tuple[Path, str] | None = None,
         cache_dir: Path | None = None,
         draft_voxel: float = DRAFT_VOXEL_MM,
+        bone: tuple[Mesh, list[int]] | None = None,
     ) -> None:
         self.workdir = Path(workdir).resolve()
         self.source = source
@@ -102,7 +103,8 @@ class Studio:
         self._wf: Workflow | None = None
         self._gesture: str | None = None  # the key of the control being dragged
         self._draft_warm = False  # the draft voxel's upstream stages are cached
-        self.bone, self.labels = _bone_surface(recipe)
+        # (``bone``: the surface and labels :meth:`open` already read, not read again)
+        self.bone, self.labels = _bone_surface(recipe) if bone is None else bone
         self.picker = RayPicker(self.bone)
         self.bone_view = display_mesh(self.bone)
 
@@ -139,16 +141,16 @@ class Studio:
 
             mesh = read_mesh(path)
             data = {"input": {"mesh": str(path)}, "roi": default_roi(mesh.vertices)}
-            return cls(Recipe.model_validate(data), workdir, **kw)
+            return cls(Recipe.model_validate(data), workdir, bone=(mesh, []), **kw)
         if kind in ("volume", "dicom"):
             spec = {"volume": str(path)}
             if label is not None:
                 spec["labels"] = [int(label)]
             if threshold is not None:
                 spec["threshold"] = float(threshold)
-            surface = _volume_surface(spec)
+            surface, labels = _volume_surface(spec)
             data = {"input": spec, "roi": default_roi(surface.vertices)}
-            return cls(Recipe.model_validate(data), workdir, **kw)
+            return cls(Recipe.model_validate(data), workdir, bone=(surface, labels), **kw)
         raise InputError(
             f"{name}: open a recipe (.toml), a bone mesh (.stl, .obj, .ply, .3mf), a label "
             "volume (.nii, .nii.gz, .nrrd) or a DICOM folder"
@@ -408,12 +410,13 @@ def _bone_surface(recipe: Recipe) -> tuple[Mesh, list[int]]:
 
         return read_mesh(inp.mesh, units=inp.units), []
     spec = {"volume": inp.volume, "labels": inp.labels, "threshold": inp.threshold}
-    return _volume_surface(spec), _labels_of(inp.volume)
+    return _volume_surface(spec)
 
 
-def _volume_surface(spec: dict) -> Mesh:
+def _volume_surface(spec: dict) -> tuple[Mesh, list[int]]:
     """The bone surface of a label volume at its own resolution (within
-    :data:`VOLUME_VIEW_VOXEL_MM`), for pointing and display."""
+    :data:`VOLUME_VIEW_VOXEL_MM`), for pointing and display, and the volume's labels (the
+    image read once for both)."""
     from ..design.label_volume import label_volume_to_levelset, read_label_image
     from ..kernel.volume_to_mesh import levelset_to_mesh
 
@@ -428,14 +431,13 @@ def _volume_surface(spec: dict) -> Mesh:
         raise ParameterError(
             "the label volume has no bone to show for the labels chosen", spec["volume"]
         )
-    return mesh
+    return mesh, _labels_of(img)
 
 
-def _labels_of(path: str) -> list[int]:
+def _labels_of(img) -> list[int]:
     """The labels of a label map (at most 256), or [] for an intensity image (CT)."""
-    from ..design.label_volume import looks_like_intensities, read_label_image
+    from ..design.label_volume import looks_like_intensities
 
-    img = read_label_image(path)
     if img.intensities or looks_like_intensities(img.data):
         return []
     data = img.data[np.isfinite(img.data)] if img.data.dtype.kind == "f" else img.data
