@@ -164,6 +164,7 @@ def cmd_porous(args: argparse.Namespace) -> int:
                     ("seeds_per_cm3", args.seeds_per_cm3),
                     ("seed_spacing_mm", args.seed_spacing),
                     ("min_feature_mm", args.min_feature),
+                    ("boundary", args.boundary),
                 )
                 if v is not None
             },
@@ -377,6 +378,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--min-feature", type=float, default=None, help="thinnest printable strut/wall, mm (0.4)"
+    )
+    s.add_argument(
+        "--boundary",
+        default=None,
+        choices=["closed", "open"],
+        help="closed (default): cut ends joined along the surface; open: cut at the surface, "
+        "slivers under --min-feature removed",
     )
     s.add_argument("--n-surface", type=int, default=600, help="voronoi surface seeds")
     s.add_argument("--seed", type=int, default=0, help="voronoi random seed")

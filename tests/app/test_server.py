@@ -141,6 +141,10 @@ def test_architecture_switches_enable_the_right_controls(app):
     assert not _control(app, "cell size (mm)").disabled
     assert _control(app, "seeds inside").disabled
     assert not app.use_target.disabled
+    boundary = _control(app, "boundary (open: cut at the surface)")
+    assert not boundary.disabled and boundary.value == "closed"
+    _from_browser(boundary, "open")
+    assert app.studio.recipe.porous["a"].boundary == "open"
     _from_browser(app.arch, "gyroid")
     p = app.studio.recipe.porous["a"]
     assert p.thickness is not None and p.strut_diameter is None

@@ -302,6 +302,12 @@ class StudioApp:
                 self._porous_read("n_surface", 600),
             )
             self._number(pk("seed"), "random seed", 0, 10**6, 1, self._porous_read("seed", 0))
+            self._dropdown(
+                pk("boundary"),
+                "boundary (open: cut at the surface)",
+                ("closed", "open"),
+                self._porous_read("boundary", "closed"),
+            )
             self.graded = gui.add_checkbox("grade the size with distance to the bone", False)
             self.graded.on_update(self._on_grading_toggle)
             gk = self._grading_key
@@ -373,6 +379,11 @@ class StudioApp:
             label, int(read(self.studio.recipe)), min=lo, max=hi, step=step
         )
         self._bind(h, key, read, lambda v: int(v), dragging=False)
+        return h
+
+    def _dropdown(self, key, label, options, read) -> Any:
+        h = self.server.gui.add_dropdown(label, options, initial_value=read(self.studio.recipe))
+        self._bind(h, key, read, lambda v: v, dragging=False)
         return h
 
     def _bind(self, handle, key, read, write, *, dragging: bool) -> None:

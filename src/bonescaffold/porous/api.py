@@ -31,6 +31,7 @@ from .common import (
     porosity,
     solve_for_porosity,
 )
+from .slivers import remove_slivers
 from .targets import (
     DEFAULT_MIN_FEATURE_MM,
     MM3_PER_CM3,
@@ -107,6 +108,13 @@ class PorousParams(BaseModel):
         description="thinnest printable strut/wall (nozzle), mm; pore_diameter targets hold "
         "to 0.4 when not given, porosity-only solves only when it is given",
     )
+    # None means "closed": left unset, the parameters' dump (recipe, report) stays as it was
+    boundary: Literal["closed", "open"] | None = Field(
+        None,
+        description="closed: the pattern's cut ends joined along the surface (rim, surface "
+        "struts); open: cut at the surface as in the paper, slivers thinner than "
+        "min_feature_mm (0.4 when not given) removed",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -171,6 +179,16 @@ class PorousParams(BaseModel):
     def size_name(self) -> str:
         return "thickness" if self.architecture in TPMS else "strut_diameter"
 
+    @property
+    def closed(self) -> bool:
+        """Whether the pattern's boundary is closed (the default)."""
+        return self.boundary != "open"
+
+    @property
+    def min_feature(self) -> float:
+        """The thinnest printable strut/wall, mm (the nozzle's 0.4 when not given)."""
+        return DEFAULT_MIN_FEATURE_MM if self.min_feature_mm is None else self.min_feature_mm
+
 
 @dataclass
 class PorousResult:
@@ -212,19 +230,31 @@ def _graded(g: Grading, dist: LevelSet):
 
 
 def _builder(params: PorousParams, solid: LevelSet, frame: LatticeFrame | None):
-    """size → confined pattern, for the cell size / seed count in ``params``."""
-    a = params.architecture
+    """size → confined pattern, for the cell size / seed count in ``params``; an open
+    boundary is the pattern cut at the surface, its unprintable slivers removed."""
+    a, closed = params.architecture, params.closed
     if a in TPMS:
         from .tpms import tpms_sheet
 
-        return lambda size: tpms_sheet(solid, a, params.cell_size, size, frame)
-    if a in LATTICES:
+        def raw(size):
+            return tpms_sheet(solid, a, params.cell_size, size, frame, rim=closed)
+    elif a in LATTICES:
         from .lattice import strut_lattice
 
-        return lambda size: strut_lattice(solid, a, params.cell_size, size, frame)
-    from .voronoi import voronoi_struts
+        def raw(size):
+            return strut_lattice(solid, a, params.cell_size, size, frame, close_boundary=closed)
+    else:
+        from .voronoi import voronoi_struts
 
-    return lambda size: voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size)
+        def raw(size):
+            return voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size,
+                                  close_boundary=closed)  # fmt: skip
+
+    if closed:
+        return raw
+    return lambda size: remove_slivers(
+        resize(raw(size), solid.offset, solid.shape), solid, params.min_feature
+    )
 
 
 #: a target counts as met within these (the porosity in points, the pore diameter relative)
@@ -333,9 +363,7 @@ def _pore_target(solid, params: PorousParams, flange_region, frame, finished) ->
         pore_diameter=params.pore_diameter,
         porosity=params.porosity,
         size=getattr(params, size_name),
-        min_feature=DEFAULT_MIN_FEATURE_MM
-        if params.min_feature_mm is None
-        else params.min_feature_mm,
+        min_feature=params.min_feature,
         definition=params.pore_diameter_definition or "effective",
         size_name=size_name,
         length_name="seed_spacing_mm" if voronoi else "cell_size",
