@@ -189,6 +189,17 @@ def test_pore_diameter_target_replaces_the_given_cell_and_back(app):
     assert _control(app, "seeds inside").disabled
     _from_browser(app.use_pore, False)
     assert app.studio.recipe.porous["a"].n_random == 600
+    _from_browser(app.cell_graded, True)
+    p = app.studio.recipe.porous["a"]
+    assert p.cell_grading is not None and p.n_random is None
+    assert app.use_pore.disabled and _control(app, "seeds inside").disabled
+    assert not _control(app, "cell far (mm)").disabled
+    _from_browser(_control(app, "cell far (mm)"), 9.0)
+    assert app.studio.recipe.porous["a"].cell_grading.far == 9.0
+    _from_browser(app.cell_graded, False)
+    p = app.studio.recipe.porous["a"]
+    assert p.cell_grading is None and p.n_random == 600
+    assert _control(app, "cell far (mm)").disabled
     _from_browser(app.arch, "none (solid)")
     assert app.use_pore.disabled
     _settle(app)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bonescaffold.cli import main
-from bonescaffold.errors import InputError
+from bonescaffold.errors import InputError, ParameterError
 from bonescaffold.porous.api import PorousParams
 from bonescaffold.workflow.demo import example_recipe_text, phantom_recipe
 from bonescaffold.workflow.recipe import load_recipe, parse_recipe
@@ -251,6 +251,7 @@ def test_report_schema_and_files(porous_run):
         "volume_mm3",
         "porosity",
         "pore_diameter_mm",
+        "pore_diameter_whole_cells_mm",
         "interconnectivity",
         "insertion_max_overlap_mm3",
         "printability",
@@ -283,6 +284,30 @@ def test_architecture_edit_reruns_only_porous(porous_run):
     wf2.get("check_porous_mesh_a")
     wf2.get("check_solid_mesh_a")
     assert "check_porous_mesh_a" in wf2.graph.ran and "check_solid_mesh_a" not in wf2.graph.ran
+
+
+def test_graded_cells_from_a_recipe(porous_run):
+    """cell_grading reaches the porous step with the bone; the pores are measured per zone."""
+    wf = porous_run[0]
+    g = {"at_bone": 6.0, "far": 10.0, "distance": 10.0}
+    pp = PorousParams(architecture="gyroid", thickness=1.2, cell_grading=g)
+    wf2 = wf.edit(wf.recipe.model_copy(update={"porous": {"a": pp}}))
+    ev = wf2.get("evaluation_a")
+    assert len(ev["pores"].effective_diameter_mm) > 5 and ev["interconnectivity"] > 0.99
+    check = wf2.get("check_porous_mesh_a")
+    assert check["printable"] and check["shells"] == 1
+
+
+def test_the_nozzle_is_the_porous_minimum_feature(porous_run):
+    """A porosity solve whose walls come out thinner than the recipe's nozzle is refused."""
+    wf = porous_run[0]
+    pp = PorousParams(architecture="gyroid", cell_size=8.0, porosity=0.45)
+    r = wf.recipe.model_copy(update={"porous": {"a": pp}})
+    res = wf.edit(r).get("porous_a")  # the default nozzle (0.4 mm) takes it
+    assert res.size_mm < 2.0
+    wide = r.model_copy(update={"evaluation": r.evaluation.model_copy(update={"nozzle_mm": 2.0})})
+    with pytest.raises(ParameterError, match="min_feature_mm 2"):
+        wf.edit(wide).get("porous_a")
 
 
 def test_flange_plates_are_trimmed_by_the_shadow_past_the_roi_box(warm):

@@ -323,6 +323,28 @@ class StudioApp:
             self._slider(
                 gk("distance"), "over (mm)", 1.0, 40.0, 0.5, self._grading_read("distance", 10.0)
             )
+            self.cell_graded = gui.add_checkbox("grade the cell with distance to the bone", False)
+            self.cell_graded.on_update(self._on_cell_grading_toggle)
+            ck = self._cell_grading_key
+            self._slider(
+                ck("at_bone"),
+                "cell at the bone (mm)",
+                1.0,
+                15.0,
+                0.1,
+                self._cell_grading_read("at_bone", 4.0),
+            )
+            self._slider(
+                ck("far"), "cell far (mm)", 1.0, 15.0, 0.1, self._cell_grading_read("far", 8.0)
+            )
+            self._slider(
+                ck("distance"),
+                "cell over (mm)",
+                1.0,
+                40.0,
+                0.5,
+                self._cell_grading_read("distance", 10.0),
+            )
             self._refusal_slot("porous")
         with tabs.add_tab("View"):
             self.show_bone = gui.add_checkbox("bone", True)
@@ -447,7 +469,9 @@ class StudioApp:
                 return None
             if name in ("porosity", "pore_diameter", "n_random"):  # only when given
                 return f"porous.{b}.{name}" if getattr(p, name) is not None else None
-            if name == "cell_size" and (p.architecture == "voronoi" or p.pore_diameter):
+            if name == "cell_size" and (
+                p.architecture == "voronoi" or p.pore_diameter or p.cell_grading
+            ):
                 return None
             return f"porous.{b}.{name}"
 
@@ -471,6 +495,25 @@ class StudioApp:
             return None if p is None or p.grading is None else f"porous.{b}.grading.{name}"
 
         return key
+
+    def _cell_grading_key(self, name: str) -> Callable[[], str | None]:
+        def key():
+            b = self.porous_body.value
+            p = self.studio.recipe.porous.get(b)
+            if p is None or p.cell_grading is None:
+                return None
+            return f"porous.{b}.cell_grading.{name}"
+
+        return key
+
+    def _cell_grading_read(self, name: str, default) -> Callable:
+        def read(r):
+            b = self.porous_body.value if hasattr(self, "porous_body") else "a"
+            p = r.porous.get(b)
+            g = None if p is None else p.cell_grading
+            return default if g is None else getattr(g, name)
+
+        return read
 
     def _grading_read(self, name: str, default) -> Callable:
         def read(r):
@@ -722,6 +765,30 @@ class StudioApp:
         self.edit(
             f"porous.{b}", d, label=f"body {b}: " + ("graded" if self.graded.value else "uniform")
         )
+        self._sync_controls()
+
+    def _on_cell_grading_toggle(self, event) -> None:
+        """On: the cell (seed spacing) grows from the one given at the bone to twice it over
+        10 mm; off: the cell (seed count) is given again."""
+        if event.client is None:
+            return
+        b = self.porous_body.value
+        p = self.studio.recipe.porous.get(b)
+        if p is None:
+            self._sync_controls()
+            return
+        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+        if self.cell_graded.value:
+            start = p.cell_size or 4.0
+            for k in ("cell_size", "n_random", "seeds_per_cm3", "seed_spacing_mm",
+                      "pore_diameter", "pore_diameter_definition"):  # fmt: skip
+                d.pop(k, None)
+            d["cell_grading"] = {"at_bone": start, "far": round(2.0 * start, 2), "distance": 10.0}
+        else:
+            d.pop("cell_grading", None)
+            _give_the_cell(d, p)
+        on = self.cell_graded.value
+        self.edit(f"porous.{b}", d, label=f"body {b}: " + ("graded cell" if on else "uniform cell"))
         self._sync_controls()
 
     def _on_click(self, event) -> None:
@@ -1222,7 +1289,8 @@ class StudioApp:
 
     def _draw_results(self, prev: Preview) -> None:
         rows = [
-            "| body | triangles | printable | porosity | mean pore Ø | connected | thinnest |",
+            "| body | triangles | printable | porosity | mean pore Ø (whole cells) | connected "
+            "| thinnest |",
             "|---|---|---|---|---|---|---|",
         ]
         nozzle = prev.recipe.evaluation.nozzle_mm
@@ -1238,6 +1306,8 @@ class StudioApp:
             pok = "—" if pchk is None else ("yes" if pchk["printable"] else "**NO**")
             pores = ev["pores"].effective_diameter_mm
             mean = f"{pores.mean():.2f} mm" if len(pores) else "no pore"
+            whole = ev.get("pore_diameter_whole_cells_mm")
+            mean += f" ({whole:.2f} mm)" if whole is not None else " (no whole cell)"
             t = ev["min_thickness_mm"]
             thin = f"{t:.2f} mm" + (" **< nozzle**" if t < nozzle else "")
             rows.append(f"| {b} solid | {m.n_faces:,} | {ok} | | | | |")
@@ -1305,8 +1375,9 @@ class StudioApp:
         self.use_target.value = p is not None and p.porosity is not None
         self.graded.value = p is not None and p.grading is not None
         self.use_pore.value = p is not None and p.pore_diameter is not None
-        self.use_target.disabled = self.graded.disabled = p is None
-        self.use_pore.disabled = p is None or p.grading is not None
+        self.cell_graded.value = p is not None and p.cell_grading is not None
+        self.use_target.disabled = self.graded.disabled = self.cell_graded.disabled = p is None
+        self.use_pore.disabled = p is None or p.grading is not None or p.cell_grading is not None
         i = self._curve_index()
         n_points = len(r.guided.curves[i]) if i < len(r.guided.curves) else 0
         self.point_sel.max = max(n_points - 1, 0)

@@ -349,6 +349,7 @@ def pore_sizes(
     flange_region: LevelSet | None = None,
     *,
     min_volume_voxels: int = 8,
+    whole_cells: bool = False,
 ) -> PoreStats:
     """Pores as the pore space split by ``cell_of`` (world points (n,3) → integer cell id).
 
@@ -357,6 +358,10 @@ def pore_sizes(
     Pores are listed cell by cell (ascending id), within a cell in raster order. The inscribed
     diameter is twice the largest Euclidean distance from a pore sample to the nearest sample
     outside the pore space (of any cell).
+
+    ``whole_cells``: only the pores of the cells wholly inside the solid (no sample of the cell
+    outside it or in the flange region), the pores a design makes; the distances are still
+    taken over the whole pore space, so a cut neighbour's pore space is no wall.
     """
     z = np.zeros(0)
     m = _crop_masks(solid, porous, flange_region)
@@ -379,10 +384,29 @@ def pore_sizes(
     h = solid.voxel
     radius = np.sqrt(r2[1:][order]) * h
     keep = counts >= min_volume_voxels
+    if whole_cells:
+        keep &= ~_cut_cells(s, offset, h, cell_of, np.unique(cells))[piece_cell[1:][order]]
     vol = counts[keep] * h**3
     eff = (6.0 * vol / np.pi) ** (1.0 / 3.0)
     ins = 2.0 * radius[keep]
     return PoreStats(eff, ins, vol)
+
+
+def _cut_cells(inside: np.ndarray, offset, h: float, cell_of, ids: np.ndarray) -> np.ndarray:
+    """Per cell of ``ids`` (the pores' cells, sorted): whether any sample of the crop box
+    outside ``inside`` (outside the solid, or in the flange region) falls in it. The box is
+    the solid's inside grown by a sample, so a cell reaching past it is cut too."""
+    out = ~inside
+    out[[0, -1]] = out[:, [0, -1]] = out[:, :, [0, -1]] = True
+    cut = np.zeros(len(ids), dtype=bool)
+    ijk = np.argwhere(out)
+    for q in range(0, len(ijk), 1 << 20):
+        c = np.asarray(cell_of((ijk[q : q + (1 << 20)] + offset) * h), dtype=np.int64)
+        pos = np.searchsorted(ids, c)
+        hit = pos < len(ids)
+        hit[hit] = ids[pos[hit]] == c[hit]
+        cut[pos[hit]] = True
+    return cut
 
 
 def cells_lattice(cell_size: float, frame=None) -> Callable[[np.ndarray], np.ndarray]:

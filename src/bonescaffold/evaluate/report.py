@@ -5,6 +5,8 @@ meshes, the flanges' kept-solid part excluded), ``porosity_field`` (the same fro
 sets' samples: the cross-check), ``islands_mm3`` (fill left out to keep one piece),
 ``pore_diameter_mm``
 {mean, median, p10, p90, histogram}, ``inscribed_diameter_mm`` (same keys),
+``pore_diameter_whole_cells_mm`` (the mean effective diameter of the pores of the cells wholly
+inside the body, what a pore-diameter target meets; null when no cell is whole),
 ``interconnectivity``, ``closed_pores``, ``specific_surface_mm-1``, ``min_thickness_mm``
 (1st percentile, more than one median thickness inside the scaffold),
 ``min_thickness_at_surface_mm`` (the same with the wedges at its cut surface),
@@ -92,6 +94,9 @@ def write_report(
                 if b.get("porosity_field") is not None
                 else "-",
                 f"{pd.get('mean', float('nan')):.2f}" if pd.get("n") else "-",
+                f"{b['pore_diameter_whole_cells_mm']:.2f}"
+                if b.get("pore_diameter_whole_cells_mm") is not None
+                else "-",
                 f"{100 * b['interconnectivity']:.1f} %"
                 if b.get("interconnectivity") is not None
                 else "-",
@@ -103,7 +108,7 @@ def write_report(
     summary = _table(
         rows,
         ("body", "volume mm³", "porosity (meshes)", "porosity (field)", "mean pore Ø mm",
-         "interconnected",
+         "mean pore Ø, whole cells mm", "interconnected",
          "max insertion overlap mm³", "triangles", "printability"),
     )  # fmt: skip
     checks = []

@@ -19,12 +19,13 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-from scipy import ndimage
 
 from ..errors import ParameterError
 from ..kernel.levelset import LevelSet, resize
+from .cells import PoreCells
 from .common import (
     LatticeFrame,
+    bone_distance,
     fill_enclosed_voids,
     fuse_flanges,
     keep_largest_component,
@@ -58,12 +59,13 @@ Architecture = Literal[
 
 
 class Grading(BaseModel):
-    """Thickness/diameter varying linearly with the distance to the host bone surface."""
+    """A size varying linearly with the distance to the host bone surface: the thickness /
+    strut diameter (``grading``) or the cell size / Voronoi seed spacing (``cell_grading``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    at_bone: float = Field(gt=0, le=50, description="thickness/diameter at the bone surface, mm")
-    far: float = Field(gt=0, le=50, description="thickness/diameter at `distance` and beyond, mm")
+    at_bone: float = Field(gt=0, le=100, description="the size at the bone surface, mm")
+    far: float = Field(gt=0, le=100, description="the size at `distance` and beyond, mm")
     distance: float = Field(10.0, gt=0, le=1000, description="mm from the bone over which it ramps")
 
 
@@ -85,6 +87,12 @@ class PorousParams(BaseModel):
     n_surface: int = Field(600, ge=0, le=100_000)
     seed: int = Field(0, ge=0, description="of the Voronoi seeds' random generator")
     grading: Grading | None = None
+    cell_grading: Grading | None = Field(
+        None,
+        description="cell size (lattices, TPMS) or seed spacing (voronoi) graded with the "
+        "distance to the bone; the strut/wall given or solved is the one at the bone and grows "
+        "with the cell",
+    )
     pore_diameter: float | None = Field(
         None,
         gt=0,
@@ -121,7 +129,7 @@ class PorousParams(BaseModel):
     def _default_count(cls, data):
         """n_random is 600 unless the count is given another way or solved."""
         if isinstance(data, dict) and data.get("n_random") is None:
-            other = ("seeds_per_cm3", "seed_spacing_mm", "pore_diameter")
+            other = ("seeds_per_cm3", "seed_spacing_mm", "pore_diameter", "cell_grading")
             if all(data.get(k) is None for k in other):
                 data = {**data, "n_random": 600}
         return data
@@ -131,6 +139,7 @@ class PorousParams(BaseModel):
         self._seed_count()
         if self.pore_diameter is not None:
             return self._pore_target()
+        self._cell_grading()
         a = self.architecture
         size = "thickness" if a in TPMS else "strut_diameter"
         given = getattr(self, size)
@@ -139,8 +148,8 @@ class PorousParams(BaseModel):
                 raise ValueError(f"grading sets the {size}: give neither {size} nor porosity")
         elif (given is None) == (self.porosity is None):
             raise ValueError(f"{a} needs exactly one of {size} or porosity")
-        if a != "voronoi" and self.cell_size is None:
-            raise ValueError(f"{a} needs cell_size")
+        if a != "voronoi" and self.cell_size is None and self.cell_grading is None:
+            raise ValueError(f"{a} needs cell_size (or cell_grading)")
         wrong = "strut_diameter" if a in TPMS else "thickness"
         if getattr(self, wrong) is not None:
             raise ValueError(f"{a} takes {size}, not {wrong}")
@@ -156,11 +165,25 @@ class PorousParams(BaseModel):
         if len(ways) > 1:
             raise ValueError(f"give the seed count one way only, not {' and '.join(ways)}")
 
+    def _cell_grading(self) -> None:
+        """cell_grading sets the cell size / the seed spacing: given no other way."""
+        if self.cell_grading is None:
+            return
+        if self.architecture == "voronoi":
+            given = [k for k in ("n_random", "seeds_per_cm3", "seed_spacing_mm")
+                     if getattr(self, k) is not None]  # fmt: skip
+            if given:
+                raise ValueError(f"cell_grading sets the seed spacing: give no {given[0]}")
+        elif self.cell_size is not None:
+            raise ValueError("cell_grading sets the cell size: give no cell_size")
+
     def _pore_target(self):
         """pore_diameter: alone (the size given and kept) or with porosity (size solved)."""
         a, size = self.architecture, self.size_name
         if self.grading is not None:
             raise ValueError("grading sets the sizes: give no pore_diameter with it")
+        if self.cell_grading is not None:
+            raise ValueError("pore_diameter sets the cell size: give no cell_grading with it")
         if (getattr(self, size) is None) == (self.porosity is None):
             raise ValueError(f"pore_diameter needs exactly one of {size} (kept) or porosity")
         wrong = "strut_diameter" if a in TPMS else "thickness"
@@ -203,17 +226,8 @@ class PorousResult:
     # measured on the output: {"porosity": 0..1} and, with a pore target, "pore_diameter_mm"
     # (mean, the chosen definition) and "thinnest_feature_mm" (interior, as the evaluation)
     achieved: dict = field(default_factory=dict)
-
-
-def bone_distance(bone: LevelSet, like: LevelSet) -> LevelSet:
-    """Unclamped distance (mm) to the bone on ``like``'s box, by a distance transform of the
-    bone's inside samples (accurate to about a voxel, enough for grading)."""
-    inside = resize(bone, like.offset, like.shape).values < 0
-    far = float(np.linalg.norm(like.shape)) * like.voxel
-    if not inside.any():
-        return LevelSet(np.full(like.shape, far, np.float32), like.offset, like.voxel, far)
-    d = ndimage.distance_transform_edt(~inside).astype(np.float32) * np.float32(like.voxel)
-    return LevelSet(d, like.offset, like.voxel, far)
+    # the pore cells of the pattern as built (the evaluation isolates pores with them)
+    cells: PoreCells | None = None
 
 
 def _graded(g: Grading, dist: LevelSet):
@@ -229,32 +243,103 @@ def _graded(g: Grading, dist: LevelSet):
     return size
 
 
-def _builder(params: PorousParams, solid: LevelSet, frame: LatticeFrame | None):
-    """size → confined pattern, for the cell size / seed count in ``params``; an open
-    boundary is the pattern cut at the surface, its unprintable slivers removed."""
+def _builder(
+    params: PorousParams,
+    solid: LevelSet,
+    frame: LatticeFrame | None,
+    bone: LevelSet | None = None,
+):
+    """(size → confined pattern, the pore cells) for the cell size / seed count in ``params``;
+    an open boundary is the pattern cut at the surface, its unprintable slivers removed."""
+    if params.cell_grading is not None:
+        raw, cells = _graded_cells_builder(params, solid, frame, bone)
+    else:
+        raw, cells = _uniform_builder(params, solid, frame)
+    if params.closed:
+        return raw, cells
+    return (
+        lambda size: remove_slivers(
+            resize(raw(size), solid.offset, solid.shape), solid, params.min_feature
+        ),
+        cells,
+    )
+
+
+def _uniform_builder(params: PorousParams, solid: LevelSet, frame: LatticeFrame | None):
     a, closed = params.architecture, params.closed
     if a in TPMS:
         from .tpms import tpms_sheet
 
         def raw(size):
             return tpms_sheet(solid, a, params.cell_size, size, frame, rim=closed)
-    elif a in LATTICES:
+
+        return raw, lambda: PoreCells(a, cell_size=params.cell_size, frame=frame)
+    if a in LATTICES:
         from .lattice import strut_lattice
 
         def raw(size):
             return strut_lattice(solid, a, params.cell_size, size, frame, close_boundary=closed)
-    else:
-        from .voronoi import voronoi_struts
+
+        return raw, lambda: PoreCells(a, cell_size=params.cell_size, frame=frame)
+    from .voronoi import voronoi_seeds, voronoi_struts
+
+    def raw(size):
+        return voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size,
+                              close_boundary=closed)  # fmt: skip
+
+    def cells():
+        seeds = voronoi_seeds(solid, params.n_random, params.n_surface, params.seed)
+        return PoreCells(a, seeds=seeds)
+
+    return raw, cells
+
+
+def _graded_cells_builder(params, solid: LevelSet, frame: LatticeFrame | None, bone):
+    """The builder with the cell size / seed spacing graded (:mod:`.cell_grading`)."""
+    from . import cell_grading as cg
+
+    if bone is None:
+        raise ParameterError(
+            "cell_grading by distance to the bone needs the bone level set", key="cell_grading"
+        )
+    a, closed, g = params.architecture, params.closed, params.cell_grading
+    dist = bone_distance(bone, solid)
+    if a == "voronoi":
+        from .voronoi import voronoi_seeds, voronoi_struts
+
+        pts = cg.graded_random_points(solid, g.at_bone, g.far, g.distance, dist, params.seed)
 
         def raw(size):
-            return voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size,
-                                  close_boundary=closed)  # fmt: skip
+            d = size if callable(size) else cg.scaled_diameter(size, g.at_bone, g.far,
+                                                                g.distance, dist)  # fmt: skip
+            return voronoi_struts(solid, 0, params.n_surface, params.seed, d,
+                                  close_boundary=closed, random_points=pts)  # fmt: skip
 
-    if closed:
-        return raw
-    return lambda size: remove_slivers(
-        resize(raw(size), solid.offset, solid.shape), solid, params.min_feature
-    )
+        def cells():
+            seeds = voronoi_seeds(solid, len(pts), params.n_surface, params.seed, pts)
+            return PoreCells(a, seeds=seeds)
+
+        return raw, cells
+    zones = cg.zones_for(g.at_bone, g.far, g.distance)
+
+    def cells():
+        return PoreCells(a, frame=frame, levels=zones.levels, edges=zones.edges, distance=dist)
+
+    if a in TPMS:
+        from .tpms import tpms_sheet
+
+        blend = cg.cell_blend(zones, dist, solid)
+
+        def raw(size):
+            t = size if callable(size) else cg.scaled_size(size, zones, dist)
+            return tpms_sheet(solid, a, blend, t, frame, rim=closed)
+
+        return raw, cells
+
+    def raw(size):
+        return cg.graded_lattice(solid, a, zones, bone, size, frame, closed=closed)
+
+    return raw, cells
 
 
 #: a target counts as met within these (the porosity in points, the pore diameter relative)
@@ -309,46 +394,51 @@ def make_porous(
         n = n_random_for_density(solid, seeds, key=key)
         params = params.model_copy(update={"n_random": n})
 
-    def finished(p: PorousParams, size) -> tuple[LevelSet, int]:
+    def finished(p: PorousParams, size, build=None) -> tuple[LevelSet, int]:
+        build = build or _builder(p, solid, frame, bone)[0]
         # fuse first: a piece of the pattern may hang on the flange region only
-        fused = fuse_flanges(_builder(p, solid, frame)(size), flange_region)
+        fused = fuse_flanges(build(size), flange_region)
         kept, dropped = keep_largest_component(fused)
         filled, _ = fill_enclosed_voids(kept)  # pores the flange seals off
         return filled, dropped
 
     if params.pore_diameter is not None:
         return _pore_target(solid, params, flange_region, frame, finished)
+    build, cells = _builder(params, solid, frame, bone)
     size_mm: float | None
     if params.grading is not None:
         if bone is None:
             raise ParameterError("grading by distance to the bone needs the bone level set")
-        ls, dropped = finished(params, _graded(params.grading, bone_distance(bone, solid)))
+        ls, dropped = finished(params, _graded(params.grading, bone_distance(bone, solid)), build)
         size_mm = None
     elif params.porosity is not None:
-        hi = 0.45 * (params.cell_size or 6.0)
+        cg = params.cell_grading
+        hi = 0.45 * (params.cell_size or (cg.at_bone if cg is not None else 6.0))
         lo = 2.0 * solid.voxel
         size_mm, _, _ = solve_for_porosity(
-            lambda s: finished(params, s)[0], solid, params.porosity, lo, hi,
+            lambda s: finished(params, s, build)[0], solid, params.porosity, lo, hi,
             flange_region=flange_region, size_name=params.size_name,
         )  # fmt: skip
         _check_min_feature(params, size_mm)
-        ls, dropped = finished(params, size_mm)
+        ls, dropped = finished(params, size_mm, build)
     else:
         size_mm = float(getattr(params, params.size_name))
-        ls, dropped = finished(params, size_mm)
+        ls, dropped = finished(params, size_mm, build)
     p = porosity(solid, ls, flange_region)
     solved = {} if params.porosity is None else {params.size_name: size_mm}
     if seeds is not None:
         solved["n_random"] = params.n_random
-    return PorousResult(ls, p, size_mm, dropped, params, solved, {"porosity": p})
+    return PorousResult(ls, p, size_mm, dropped, params, solved, {"porosity": p}, cells())
 
 
 def _check_min_feature(params: PorousParams, size_mm: float) -> None:
     """A porosity-only solve is held to min_feature_mm when that key is given (left out, such
-    solves stay as they always were)."""
-    if params.min_feature_mm is not None and size_mm < params.min_feature_mm:
+    solves stay as they always were); with a graded cell the thinnest is the smallest cell's."""
+    cg = params.cell_grading
+    thinnest = size_mm * (min(1.0, cg.far / cg.at_bone) if cg is not None else 1.0)
+    if params.min_feature_mm is not None and thinnest < params.min_feature_mm:
         raise ParameterError(
-            f"porosity {params.porosity:.3g} needs {size_mm:.2g} mm "
+            f"porosity {params.porosity:.3g} needs {thinnest:.2g} mm "
             f"{params.size_name.replace('_', ' ')}s, below min_feature_mm "
             f"{params.min_feature_mm:g}: use a larger cell_size or a lower porosity",
             key="min_feature_mm",
@@ -428,4 +518,4 @@ def _pore_target(solid, params: PorousParams, flange_region, frame, finished) ->
         "thinnest_feature_mm": thinnest_feature_mm(best.levelset, solid),
     }
     return PorousResult(best.levelset, best.porosity, best.size, best.dropped, built, solved,
-                        achieved)  # fmt: skip
+                        achieved, best.extra["cells"])  # fmt: skip

@@ -107,6 +107,17 @@ def fill_enclosed_voids(ls: LevelSet) -> tuple[LevelSet, int]:
     return out, n - len(border[border > 0])
 
 
+def bone_distance(bone: LevelSet, like: LevelSet) -> LevelSet:
+    """Unclamped distance (mm) to the bone on ``like``'s box, by a distance transform of the
+    bone's inside samples (accurate to about a voxel, enough for grading)."""
+    inside = resize(bone, like.offset, like.shape).values < 0
+    far = float(np.linalg.norm(like.shape)) * like.voxel
+    if not inside.any():
+        return LevelSet(np.full(like.shape, far, np.float32), like.offset, like.voxel, far)
+    d = ndimage.distance_transform_edt(~inside).astype(np.float32) * np.float32(like.voxel)
+    return LevelSet(d, like.offset, like.voxel, far)
+
+
 def fuse_flanges(porous: LevelSet, flange_region: LevelSet | None) -> LevelSet:
     """Union the solid flange region back (paper: flanges stay solid)."""
     return porous if flange_region is None else composite.union(porous, flange_region)

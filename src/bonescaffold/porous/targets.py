@@ -41,6 +41,7 @@ from ..errors import ParameterError
 from ..evaluate import pores as pm
 from ..kernel import fields
 from ..kernel.levelset import LevelSet
+from .cells import PoreCells
 from .common import LatticeFrame, porosity
 
 #: Poisson–Voronoi edge length per volume, in units of ρ^(2/3) (Meijering)
@@ -103,26 +104,11 @@ def pore_cells(
     cell_size: float | None = None,
     frame: LatticeFrame | None = None,
     seeds: np.ndarray | None = None,
-) -> Callable[[np.ndarray], np.ndarray]:
+) -> PoreCells:
     """The evaluation's pore cells of an architecture (world points (n, 3) mm → cell id)."""
-    from .api import LATTICES, TPMS
-
-    if architecture in LATTICES:
-        return pm.cells_lattice(cell_size, frame)
-    if architecture in TPMS:
-        from .tpms import tpms_value
-
-        k = 2.0 * np.pi / cell_size  # phase (radians) per mm in the pattern frame
-
-        def side(q: np.ndarray) -> np.ndarray:
-            if frame is None:
-                lx, ly, lz = q[:, 0], q[:, 1], q[:, 2]
-            else:
-                lx, ly, lz = frame.to_local(q[:, 0], q[:, 1], q[:, 2])
-            return tpms_value(architecture, k * lx, k * ly, k * lz)
-
-        return pm.cells_tpms(cell_size, side, frame)
-    return pm.cells_voronoi(seeds)
+    if architecture == "voronoi":
+        return PoreCells(architecture, seeds=np.asarray(seeds, dtype=np.float64))
+    return PoreCells(architecture, cell_size=float(cell_size), frame=frame)
 
 
 def interior_cells(
@@ -167,11 +153,13 @@ def mean_pore_diameter(
     too, as the evaluation's summary does: that mean jumps where the cell size lets a new
     layer of cut cells in (at body extent / integer), so it is a poor target. Falls back to all
     pores when no cell is whole."""
+    st = None
     if interior:
-        inner = interior_cells(solid, cell_of, flange_region)
-        if not inner.is_empty:
-            solid, flange_region = inner, None
-    st = pm.pore_sizes(solid, porous, cell_of, flange_region, min_volume_voxels=MIN_PORE_VOXELS)
+        st = pm.pore_sizes(solid, porous, cell_of, flange_region,
+                           min_volume_voxels=MIN_PORE_VOXELS, whole_cells=True)  # fmt: skip
+    if st is None or not len(st.effective_diameter_mm):
+        st = pm.pore_sizes(solid, porous, cell_of, flange_region,
+                           min_volume_voxels=MIN_PORE_VOXELS)  # fmt: skip
     d = st.effective_diameter_mm if definition == "effective" else st.inscribed_diameter_mm
     return float(d.mean()) if len(d) else 0.0
 

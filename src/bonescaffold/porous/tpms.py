@@ -89,6 +89,7 @@ is that of parallel surfaces, ``A t + t^3/12 int K``, within 1.1 %.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
@@ -345,6 +346,61 @@ def _sheet(
                 out[i, j, k] = min(band, max(-band, v))
 
 
+@njit(cache=True, inline="always")
+def _lookup(table, n, gx, gy, gz):  # pragma: no cover - jitted
+    """Periodic trilinear lookup of the table at cell coordinates (gx, gy, gz) × n."""
+    fx, fy, fz = np.floor(gx), np.floor(gy), np.floor(gz)
+    tx, ty, tz = gx - fx, gy - fy, gz - fz
+    i0 = int(fx) % n
+    j0 = int(fy) % n
+    k0 = int(fz) % n
+    i1, j1, k1 = (i0 + 1) % n, (j0 + 1) % n, (k0 + 1) % n
+    c00 = table[i0, j0, k0] * (1 - tz) + table[i0, j0, k1] * tz
+    c01 = table[i0, j1, k0] * (1 - tz) + table[i0, j1, k1] * tz
+    c10 = table[i1, j0, k0] * (1 - tz) + table[i1, j0, k1] * tz
+    c11 = table[i1, j1, k0] * (1 - tz) + table[i1, j1, k1] * tz
+    c0 = c00 * (1 - ty) + c01 * ty
+    c1 = c10 * (1 - ty) + c11 * ty
+    return c0 * (1 - tx) + c1 * tx
+
+
+@njit(cache=True, parallel=True)
+def _sheet_blend(
+    solid, offset, h, band, table, levels, zlo, zw, rot, origin, half_t, graded, out
+):  # pragma: no cover - jitted
+    """As :func:`_sheet` with the cell size of zone ``zlo`` blended (weight ``zw``) into the
+    next zone's: D = (1 - w) D(L_k) + w D(L_k+1), each D in mm."""
+    nx, ny, nz = solid.shape
+    n = table.shape[0]
+    for i in prange(nx):
+        x = (offset[0] + i) * h - origin[0]
+        for j in range(ny):
+            y = (offset[1] + j) * h - origin[1]
+            for k in range(nz):
+                s = solid[i, j, k]
+                if s >= band:
+                    out[i, j, k] = band
+                    continue
+                z = (offset[2] + k) * h - origin[2]
+                ux = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2] * z
+                uy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2] * z
+                uz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2] * z
+                q = zlo[i, j, k]
+                w = zw[i, j, k]
+                cell = levels[q]
+                inv = n / cell
+                d = _lookup(table, n, ux * inv, uy * inv, uz * inv) * cell
+                if w > 0:
+                    cell2 = levels[q + 1]
+                    inv2 = n / cell2
+                    d2 = _lookup(table, n, ux * inv2, uy * inv2, uz * inv2) * cell2
+                    d = (1 - w) * d + w * d2
+                v = abs(d) - (half_t[i, j, k] if graded else half_t[0, 0, 0])
+                if s > v:
+                    v = s
+                out[i, j, k] = min(band, max(-band, v))
+
+
 def _half_thickness(
     thickness: float | Callable, solid: LevelSet, cell: float
 ) -> tuple[np.ndarray, bool]:
@@ -591,10 +647,20 @@ def _fill_voids(values: np.ndarray, solid: LevelSet) -> int:
 # ------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True, eq=False)
+class CellBlend:
+    """Cell sizes per zone and, per sample of the solid's box, the zone and the weight of the
+    next zone's cell (see :mod:`bonescaffold.porous.cell_grading`)."""
+
+    levels: np.ndarray  # (K,) cell size of each zone, mm, increasing from the bone out
+    zone: np.ndarray  # int32 on the solid's box: the zone (its cell is blended into zone + 1)
+    weight: np.ndarray  # float32 on the solid's box, 0..1: the share of zone + 1's cell
+
+
 def tpms_sheet(
     solid: LevelSet,
     kind: str,
-    cell_size: float,
+    cell_size: float | CellBlend,
     thickness: float | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
     frame: LatticeFrame | None = None,
     *,
@@ -606,7 +672,8 @@ def tpms_sheet(
     ----------
     solid : the solid scaffold (mm, negative inside); the result is on its box and band.
     kind : one of :data:`TPMS_KINDS`.
-    cell_size : period L of the surface along each local axis, mm (at least 4 voxels).
+    cell_size : period L of the surface along each local axis, mm (at least 4 voxels), or a
+        :class:`CellBlend` of several (graded cell size).
     thickness : wall thickness t, mm, measured along the surface normal (a true distance):
         a number, or a callable ``t(x, y, z)`` of world coordinates (1-D arrays, mm) for
         graded walls. Must stay in ``[2 voxels, L/2)``; walls thicker than twice the larger
@@ -629,21 +696,36 @@ def tpms_sheet(
     """
     k = _kind_id(kind)
     h = solid.voxel
-    cell = _checked_cell(cell_size, h)
+    blend = cell_size if isinstance(cell_size, CellBlend) else None
+    if blend is not None:
+        levels = np.array([_checked_cell(c, h) for c in blend.levels], dtype=np.float64)
+        if blend.zone.shape != solid.shape or blend.weight.shape != solid.shape:
+            raise ParameterError("the cell blend must be on the solid's box")
+        cell, big = float(levels.min()), float(levels.max())
+    else:
+        cell = big = _checked_cell(cell_size, h)
     origin, rot = frame_arrays(frame)
     if solid.is_empty:
         raise ParameterError("the solid scaffold is empty: nothing to make porous")
-    half_t, graded = _half_thickness(thickness, solid, cell)
-    n = int(np.clip(np.ceil(cell / h), _TABLE_MIN, _TABLE_MAX))
+    # graded cells: each wall is checked against the largest cell (a thickness grows with it)
+    half_t, graded = _half_thickness(thickness, solid, big)
+    n = int(np.clip(np.ceil(big / h), _TABLE_MIN, _TABLE_MAX))
     reach = (float(half_t.max()) + solid.band + 2.0 * h) / cell
     table = distance_table(TPMS_KINDS[k], n, reach)
     values = np.empty(solid.shape, dtype=DTYPE)
     band = np.float32(solid.band)
-    _sheet(solid.values, solid.offset, h, band, table, cell, rot, origin, half_t, graded, values)
+    if blend is None:
+        _sheet(solid.values, solid.offset, h, band, table, cell, rot, origin, half_t, graded,
+               values)  # fmt: skip
+    else:
+        zone = np.ascontiguousarray(blend.zone, dtype=np.int32)
+        weight = np.ascontiguousarray(blend.weight, dtype=np.float32)
+        _sheet_blend(solid.values, solid.offset, h, band, table, levels, zone, weight, rot,
+                     origin, half_t, graded, values)  # fmt: skip
     if rim:
         t_min = 2.0 * float(half_t[solid.values < 0].min() if graded else half_t.flat[0])
         _edge_seam(values, solid, half_t, graded, t_min)
-        _bridge(values, solid, half_t, graded, cell)
+        _bridge(values, solid, half_t, graded, big)
         _fill_voids(values, solid)
     return LevelSet(values, solid.offset, h, solid.band)
 
@@ -660,4 +742,11 @@ def _checked_cell(cell_size: float, voxel: float) -> float:
     return cell
 
 
-__all__ = ["CHANNEL_RADIUS", "TPMS_KINDS", "distance_table", "tpms_sheet", "tpms_value"]
+__all__ = [
+    "CHANNEL_RADIUS",
+    "CellBlend",
+    "TPMS_KINDS",
+    "distance_table",
+    "tpms_sheet",
+    "tpms_value",
+]

@@ -412,10 +412,15 @@ def _seed_geometry(solid: LevelSet, n_random: int, n_surface: int) -> _Geometry:
     return _geometry(solid, lambda lo, hi: _cell_size(lo, hi, h, n) + 2.0 * h)
 
 
-def _seeds(geo: _Geometry, n_random: int, n_surface: int, seed: int) -> np.ndarray:
+def _seeds(
+    geo: _Geometry, n_random: int, n_surface: int, seed: int, random_points=None
+) -> np.ndarray:
     """Seeds from the geometry of :func:`_seed_geometry` (see :func:`voronoi_seeds`)."""
     rng = np.random.default_rng(seed)
-    random_pts = rng.uniform(geo.lo, geo.hi, size=(n_random, 3))
+    if random_points is None:
+        random_pts = rng.uniform(geo.lo, geo.hi, size=(n_random, 3))
+    else:
+        random_pts = random_points
     if n_surface == 0:
         return random_pts
     pts, tau = geo.surface, _local_thickness(geo)
@@ -432,7 +437,19 @@ def _seeds(geo: _Geometry, n_random: int, n_surface: int, seed: int) -> np.ndarr
     return np.concatenate([random_pts, pts[pick]])
 
 
-def voronoi_seeds(solid: LevelSet, n_random: int, n_surface: int, seed: int) -> np.ndarray:
+def _random_points(points) -> np.ndarray | None:
+    """Given random seeds, validated: (n, 3) finite mm, or None."""
+    if points is None:
+        return None
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise ParameterError("random_points must be an (n, 3) array of finite mm coordinates")
+    return pts
+
+
+def voronoi_seeds(
+    solid: LevelSet, n_random: int, n_surface: int, seed: int, random_points=None
+) -> np.ndarray:
     """Seed points of the Voronoi scaffold (paper A.3.1), deterministic in ``seed``.
 
     Parameters
@@ -443,13 +460,19 @@ def voronoi_seeds(solid: LevelSet, n_random: int, n_surface: int, seed: int) -> 
         ∝ 1 / local thickness (clipped to [two voxels, two mean cell sizes]), so thin regions
         get small cells.
     seed : random seed (>= 0).
+    random_points : (n, 3) mm, instead of the ``n_random`` uniform points (a graded density,
+        :mod:`bonescaffold.porous.cell_grading`); ``n_random`` is then their count.
 
     Returns
     -------
     (n_random + n_surface, 3) float64 world coordinates in mm, random points first.
     """
+    pts = _random_points(random_points)
+    if pts is not None:
+        n_random = len(pts)
     n_random, n_surface, seed = _validate_counts(n_random, n_surface, seed)
-    return _seeds(_seed_geometry(solid, n_random, n_surface), n_random, n_surface, seed)
+    geo = _seed_geometry(solid, n_random, n_surface)
+    return _seeds(geo, n_random, n_surface, seed, pts)
 
 
 # -------------------------------------------------------------------------------------------
@@ -855,8 +878,16 @@ def _fill_cavities(ls: LevelSet) -> int:
 # public builders
 # -------------------------------------------------------------------------------------------
 def _prepare(
-    solid: LevelSet, n_random: int, n_surface: int, seed: int, strut_diameter: Diameter
+    solid: LevelSet,
+    n_random: int,
+    n_surface: int,
+    seed: int,
+    strut_diameter: Diameter,
+    random_points=None,
 ) -> tuple[_Geometry, np.ndarray, float, float]:
+    pts = _random_points(random_points)
+    if pts is not None:
+        n_random = len(pts)
     n_random, n_surface, seed = _validate_counts(n_random, n_surface, seed)
     _validate_scalar_diameter(strut_diameter, solid.voxel)
     if callable(strut_diameter):
@@ -867,7 +898,7 @@ def _prepare(
     _check_diameter_values(d, solid.voxel)
     d_min, d_max = float(d.min()), float(d.max())
     geo = _seed_geometry(solid, n_random, n_surface)
-    seeds = _seeds(geo, n_random, n_surface, seed)
+    seeds = _seeds(geo, n_random, n_surface, seed, pts)
     _deepen(geo, _tube_reach(solid, d_max) + 2.0 * solid.voxel)
     return geo, seeds, d_min, d_max
 
@@ -888,6 +919,7 @@ def voronoi_struts(
     strut_diameter: Diameter,
     *,
     close_boundary: bool = True,
+    random_points=None,
 ) -> LevelSet:
     """Voronoi tessellation scaffold confined to ``solid`` (paper A.3.1, see module docstring).
 
@@ -899,6 +931,8 @@ def voronoi_struts(
         arrays in mm → mm) for graded struts; at least two voxels everywhere in the solid.
     close_boundary : add the struts along the traces of the cell walls on the surface (the
         boundary net the cut struts end on); without it the cut struts end loose.
+    random_points : the random seeds themselves instead of ``n_random`` uniform ones (see
+        :func:`voronoi_seeds`).
 
     Returns
     -------
@@ -910,7 +944,9 @@ def voronoi_struts(
         Negative or all-zero seed counts, a non-positive or under-resolved diameter, an
         empty solid, or no strut inside the solid.
     """
-    geo, seeds, d_min, d_max = _prepare(solid, n_random, n_surface, seed, strut_diameter)
+    geo, seeds, d_min, d_max = _prepare(
+        solid, n_random, n_surface, seed, strut_diameter, random_points
+    )
     dia = _diagram(geo, seeds, strut_diameter, d_min, d_max)
     net = dia.network
     if len(net.edges):

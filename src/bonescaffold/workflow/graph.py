@@ -30,7 +30,7 @@ from ..atomic import DiskFullError, atomic_open, remove_stale
 from ..errors import BonescaffoldError
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
-CACHE_VERSION = 5
+CACHE_VERSION = 6
 #: a disk entry: this, the pickle, then ``_TRAILER`` (the pickle's length and SHA-256)
 CACHE_MAGIC = b"bonescaffold-cache\x00"
 _TRAILER = struct.Struct("<Q32s")

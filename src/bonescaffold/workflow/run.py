@@ -231,6 +231,7 @@ def _report_doc(wf, bodies, ins, named, reports, evaluation) -> dict:
                 porosity_field=ev["porosity_field"],
                 size_mm=ev["size_mm"],
                 pore_diameter_mm=stats.summary(bins=bins),
+                pore_diameter_whole_cells_mm=ev["pore_diameter_whole_cells_mm"],
                 inscribed_diameter_mm=stats.summary(stats.inscribed_diameter_mm, bins=bins),
                 interconnectivity=ev["interconnectivity"],
                 closed_pores=ev["closed_pores"],

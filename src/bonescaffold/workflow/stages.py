@@ -357,9 +357,13 @@ def evaluation_stage(p: dict, finished: FinishedBody, solid_mesh, res, mesh) -> 
     v_flange = _kept_solid_volume(region, p)
     v_solid_mesh = solid_mesh.volume
     poro_mesh = (v_solid_mesh - mesh.volume) / (v_solid_mesh - v_flange)
-    cell_of = _pore_cells(res.params, solid, p)
+    cell_of = res.cells
     stats = pm.pore_sizes(solid, res.levelset, cell_of, region,
                           min_volume_voxels=p["min_pore_voxels"])  # fmt: skip
+    # the pores the design makes (cells wholly inside the body), as a pore-diameter target is
+    # met; the cut cells at the body's surface are what the cut leaves
+    whole = pm.pore_sizes(solid, res.levelset, cell_of, region, whole_cells=True,
+                          min_volume_voxels=p["min_pore_voxels"]).effective_diameter_mm  # fmt: skip
     inter, closed_vol, closed_n = pm.interconnectivity(solid, res.levelset, region)
     t_all, t_med = pm.local_thickness_mm(res.levelset)
     # the interior: one median strut/wall away from the cut surface, where the pattern meets
@@ -372,6 +376,9 @@ def evaluation_stage(p: dict, finished: FinishedBody, solid_mesh, res, mesh) -> 
         "size_mm": res.size_mm,
         "dropped_fragments": res.dropped_fragments,
         "pores": stats,
+        "pore_diameter_whole_cells_mm": None
+        if whole is None or not len(whole)
+        else float(whole.mean()),
         "interconnectivity": inter,
         "closed_pore_volume_mm3": closed_vol,
         "closed_pores": closed_n,
@@ -395,31 +402,6 @@ def _kept_solid_volume(region: LevelSet | None, p: dict) -> float:
         if region.is_empty:
             return 0.0
     return float(levelset_to_mesh(region, min_edge=p["min_edge_mm"]).volume)
-
-
-def _pore_cells(params, solid: LevelSet, p: dict):
-    """The cell decomposition the paper isolates pores with, per architecture."""
-    from ..evaluate import pores as pm
-    from ..porous.api import LATTICES, TPMS
-    from ..porous.common import LatticeFrame
-
-    cyl = Cylinder(**p["roi"])
-    frame = LatticeFrame.aligned(cyl.axis, origin=np.asarray(cyl.p0))
-    if params.architecture in LATTICES:
-        return pm.cells_lattice(params.cell_size, frame)
-    if params.architecture in TPMS:
-        from ..porous.tpms import tpms_value
-
-        k = 2.0 * np.pi / params.cell_size  # phase (radians) per mm in the pattern frame
-
-        def side(q: np.ndarray) -> np.ndarray:
-            lx, ly, lz = frame.to_local(q[:, 0], q[:, 1], q[:, 2])
-            return tpms_value(params.architecture, k * lx, k * ly, k * lz)
-
-        return pm.cells_tpms(params.cell_size, side, frame)
-    from ..porous.voronoi import voronoi_seeds
-
-    return pm.cells_voronoi(voronoi_seeds(solid, params.n_random, params.n_surface, params.seed))
 
 
 # wiring ----------------------------------------------------------------------------------
@@ -567,7 +549,7 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
                 lambda r, name=name: {
                     **_geo(r),
                     "body": name,
-                    "porous": r.porous[name].model_dump(mode="json"),
+                    "porous": _porous_params(r, name),
                 },
                 porous_stage,
             ),
@@ -607,6 +589,17 @@ def build_stages(r: Recipe) -> dict[str, Stage]:
         for m in outputs
     ]
     return {s.name: replace(s, **_context(s.name, r)) for s in stages}
+
+
+def _porous_params(r: Recipe, body: str) -> dict:
+    """A body's porous table; its minimum feature is the evaluation's nozzle unless given (the
+    default nozzle is the porous default already, so such recipes keep their cache keys)."""
+    from ..porous.targets import DEFAULT_MIN_FEATURE_MM
+
+    d = r.porous[body].model_dump(mode="json")
+    if d.get("min_feature_mm") is None and r.evaluation.nozzle_mm != DEFAULT_MIN_FEATURE_MM:
+        d["min_feature_mm"] = r.evaluation.nozzle_mm
+    return d
 
 
 def _context(stage: str, r: Recipe) -> dict[str, str]:
