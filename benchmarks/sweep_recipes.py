@@ -16,7 +16,8 @@ and the voxel range):
   (or the approach side) to the bone just past the ROI's end or across; a split plane offset
   sometimes; clearance mostly -0.2..0 mm within the schema's range; each body porous or not,
   any of the 15 architectures, explicit sizes (resolvable at the voxel nine times in ten) or a
-  porosity target; export adaptivity 0 or 0-1; STL or STL+3MF;
+  porosity target, an open boundary sometimes, a graded cell sometimes; export adaptivity 0
+  or 0-1; STL or STL+3MF;
 * the voxel: half of the recipes at 0.4 / 0.45 / 0.5 mm, 40 % uniform in 0.4-0.5, 10 % in
   0.3-0.4 (a different range, as in the test's cheap slice, is drawn uniformly).
 
@@ -533,6 +534,27 @@ def _porous(rng: np.random.Generator, voxel: float) -> dict:
     return p
 
 
+def _porous_extras(rng: np.random.Generator, p: dict) -> dict:
+    """Boundary and cell grading, from their own stream (the other draws of a seed stay as
+    they were): an open boundary one body in four, a graded cell one in five (from the drawn
+    cell, or a 3-8 mm seed spacing, growing 1.2-2x over 4-20 mm)."""
+    p = dict(p)
+    if rng.random() < 0.25:
+        p["boundary"] = "open"
+    if rng.random() < 0.2:
+        if p["architecture"] == "voronoi":
+            at_bone = float(rng.uniform(3.0, 8.0))
+            p.pop("n_random", None)
+        else:
+            at_bone = p.pop("cell_size")
+        p["cell_grading"] = {
+            "at_bone": round(at_bone, 3),
+            "far": round(at_bone * float(rng.uniform(1.2, 2.0)), 3),
+            "distance": round(float(rng.uniform(4.0, 20.0)), 2),
+        }
+    return p
+
+
 def _voxel(rng: np.random.Generator, voxel_range: tuple[float, float]) -> float:
     lo, hi = voxel_range
     if (lo, hi) != DEFAULT_VOXEL_RANGE:
@@ -654,6 +676,8 @@ def generate_recipe(
         data["export"] = {"adaptivity": round(float(rng.uniform(0.0, 1.0)), 3)}
     if rng.random() < 0.1:
         data.setdefault("export", {})["format"] = "both"
+    extras = np.random.default_rng([SWEEP_SALT, int(seed), 1])
+    data["porous"] = {b: _porous_extras(extras, p) for b, p in data["porous"].items()}
     recipe = Recipe.model_validate(data)
     summary = {
         "bone": model.name,
