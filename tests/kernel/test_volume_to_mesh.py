@@ -11,15 +11,12 @@ from bonescaffold.kernel import decimate as dec
 from bonescaffold.kernel import volume_to_mesh as v2m
 from bonescaffold.kernel.levelset import LevelSet
 from bonescaffold.kernel.volume_to_mesh import levelset_to_mesh
+from bonescaffold.mesh.check import brute_force_pairs, check_mesh, weld_vertices
 from bonescaffold.mesh.core import Mesh
 
 MIN_EDGE = 1e-3
 RNG = np.random.default_rng(20240611)
 
-try:  # a colleague's checker; assert it too when it is there
-    from bonescaffold.mesh.check import brute_force_pairs, check_mesh, weld_vertices
-except ImportError:  # pragma: no cover
-    check_mesh = brute_force_pairs = weld_vertices = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -132,9 +129,8 @@ def assert_valid(m: Mesh, min_edge: float = MIN_EDGE, check_intersections: bool 
     assert m.volume > 0.0, "inside out"
     if check_intersections:
         assert dec.self_intersections(m.vertices, m.faces)[0] == 0
-        if check_mesh is not None:
-            report = check_mesh(m, min_edge_tol=min_edge)
-            assert report.printable, report.to_dict()
+        report = check_mesh(m, min_edge_tol=min_edge)
+        assert report.printable, report.to_dict()
 
 
 def euler(m: Mesh) -> int:
@@ -249,8 +245,7 @@ def test_random_fields_intersection_free_brute_force():
     for _ in range(6):
         ls = LevelSet(_random_field(6, "round"), (0, 0, 0), 0.3, 100.0)
         m = levelset_to_mesh(ls)
-        if brute_force_pairs is not None:
-            assert len(brute_force_pairs(m.vertices, m.faces)) == 0
+        assert len(brute_force_pairs(m.vertices, m.faces)) == 0
         assert dec.self_intersections(m.vertices, m.faces)[0] == 0
 
 
@@ -447,16 +442,12 @@ def test_exact_checker_matches_reference():
     rng = np.random.default_rng(7)
     for _ in range(30):
         v, f = _tri_soup(12, rng)
-        if weld_vertices is not None:
-            v, f = weld_vertices(v, f)  # the reference welds equal points first
+        v, f = weld_vertices(v, f)  # the reference welds equal points first
         n, bad = dec.self_intersections(v, f)
-        if brute_force_pairs is not None:
-            ref = brute_force_pairs(v, f)
-            want = np.zeros(len(f), bool)
-            want[np.unique(ref)] = True
-            assert np.array_equal(bad, want)
-        else:  # pragma: no cover
-            assert n >= 0
+        ref = brute_force_pairs(v, f)
+        want = np.zeros(len(f), bool)
+        want[np.unique(ref)] = True
+        assert np.array_equal(bad, want) and n == len(ref)
 
 
 def test_exact_checker_cases():
