@@ -12,6 +12,8 @@ $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -r requirements.txt -r requirements-dev.txt
 	$(BIN)/python -m pip install -q --no-deps -e .
+	# compile the Numba kernels now, two at a time, so the first design does not wait for them
+	$(BIN)/bonescaffold warmup --jobs 2
 	touch $(STAMP)
 
 demo: $(STAMP)

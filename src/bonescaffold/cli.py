@@ -250,6 +250,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run_recipe(recipe, args.out, quiet=args.quiet, cache=not args.no_cache)
 
 
+def cmd_warmup(args: argparse.Namespace) -> int:
+    from .warmup import warm_up
+
+    if args.jobs < 1:
+        raise ParameterError(f"--jobs must be at least 1, got {args.jobs}")
+    report = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr))
+    seconds = warm_up(args.jobs, report)
+    if not args.quiet:
+        print(f"kernels compiled and cached in {seconds['total']:.0f} s", file=sys.stderr)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from .workflow.demo import run_demo
 
@@ -414,6 +426,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, default=Path("demo_out"))
     s.add_argument("--voxel", type=_positive_float, default=None, help="voxel size (mm)")
     s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("warmup", help="compile the Numba kernels once, in parallel (make runs it)")
+    s.add_argument("--jobs", type=int, default=2, help="parallel processes (2)")
+    s.set_defaults(func=cmd_warmup)
 
     s = sub.add_parser("app", help="the design studio: a local web page over one warm workflow")
     s.add_argument(

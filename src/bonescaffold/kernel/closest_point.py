@@ -585,7 +585,8 @@ def _transform(mesh, bounds, sptr, sfaces, box_lo, shape, B, d2):  # pragma: no 
             np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 3)), np.empty((3, 3)),
             np.empty((3, (n + 1) ** 2 + n, 3)),
         )  # fmt: skip
-        _slab(s, mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf)
+        # one signature: the parallel and the serial lowering of the loop index differ
+        _slab(np.int64(s), mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf)
 
 
 @njit(cache=True, parallel=True)
