@@ -263,6 +263,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.case == "femur":
+        from .cases.femur_malunion import run_femur_demo
+
+        return run_femur_demo(Path(args.out), voxel=args.voxel, quiet=args.quiet)
     from .workflow.demo import run_demo
 
     return run_demo(Path(args.out), voxel=args.voxel, quiet=args.quiet)
@@ -422,9 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-cache", action="store_true", help="ignore and keep no stage cache")
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("demo", help="run the built-in example case end to end")
+    s = sub.add_parser("demo", help="run a built-in example case end to end")
     s.add_argument("--out", type=Path, default=Path("demo_out"))
     s.add_argument("--voxel", type=_positive_float, default=None, help="voxel size (mm)")
+    s.add_argument(
+        "--case", choices=["phantom", "femur"], default="phantom",
+        help="phantom: the procedural malunited shaft; femur: a real femur, malunited, with "
+        "two defects (its bone mesh is written into --out)",
+    )  # fmt: skip
     s.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("warmup", help="compile the Numba kernels once, in parallel (make runs it)")

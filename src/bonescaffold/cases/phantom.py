@@ -61,7 +61,7 @@ _CHUNK = 1 << 20
 # ------------------------------------------------------------------------------------------
 # signed distance primitives and smooth Booleans (broadcasting numpy arrays, mm)
 # ------------------------------------------------------------------------------------------
-def _smin(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+def smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     """Quadratic smooth minimum (fillet width ``k`` mm).
 
     Its gradient is a convex combination of the arguments' gradients, so it stays 1-Lipschitz.
@@ -70,16 +70,16 @@ def _smin(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     return np.minimum(a, b) - 0.25 * k * h * h
 
 
-def _smax(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+def smooth_max(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
     """Quadratic smooth maximum (rounds the edge of an intersection by ``k`` mm)."""
-    return -_smin(-a, -b, k)
+    return -smooth_min(-a, -b, k)
 
 
-def _sd_sphere(x, y, z, c: np.ndarray, r: float) -> np.ndarray:
+def sd_sphere(x, y, z, c: np.ndarray, r: float) -> np.ndarray:
     return np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) - r
 
 
-def _sd_capsule(x, y, z, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
+def sd_capsule(x, y, z, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
     """Exact distance to the segment [a, b] minus ``r``."""
     d = b - a
     px, py, pz = x - a[0], y - a[1], z - a[2]
@@ -197,20 +197,20 @@ class FemurGeometry:
     def bone_uncut(self, x, y, z) -> np.ndarray:
         """Shaft + callus before the defect is carved."""
         lay = self.layout
-        f = _smin(
+        f = smooth_min(
             self.shaft(x, y, z),
-            _sd_capsule(x, y, z, self.callus_a, self.callus_b, lay.callus_radius),
+            sd_capsule(x, y, z, self.callus_a, self.callus_b, lay.callus_radius),
             lay.callus_fillet,
         )
         for c, r in zip(self.bump_centers, self.bump_radii, strict=True):
-            f = _smin(f, _sd_sphere(x, y, z, c, float(r)), 4.0)
+            f = smooth_min(f, sd_sphere(x, y, z, c, float(r)), 4.0)
         return f
 
     def cavity(self, x, y, z) -> np.ndarray:
         """The carved defect region (a solid; the bone is ``max(bone, -cavity)``)."""
-        f = _sd_sphere(x, y, z, self.pocket_center, self.pocket_radius)
+        f = sd_sphere(x, y, z, self.pocket_center, self.pocket_radius)
         for a, b, r in zip(self.cavity_a, self.cavity_b, self.cavity_radii, strict=True):
-            f = _smin(f, _sd_capsule(x, y, z, a, b, float(r)), 2.5)
+            f = smooth_min(f, sd_capsule(x, y, z, a, b, float(r)), 2.5)
         return f
 
     def ridge(self, x, y, z, uncut: np.ndarray | None = None) -> np.ndarray:
@@ -222,13 +222,13 @@ class FemurGeometry:
         zc = lay.z_fracture
         edge = lay.ridge_edge_y + self.ridge_amp * np.sin(self.ridge_freq * z + self.ridge_phase)
         lip = np.sqrt(1.0 + (self.ridge_amp * self.ridge_freq) ** 2)
-        sel = _smax((edge - y) / lip, np.abs(z - zc) - lay.ridge_half_z, 1.5)
-        return _smax(shell, sel, 1.0)
+        sel = smooth_max((edge - y) / lip, np.abs(z - zc) - lay.ridge_half_z, 1.5)
+        return smooth_max(shell, sel, 1.0)
 
     def island(self, x, y, z) -> np.ndarray:
-        f = _sd_sphere(x, y, z, self.island_centers[0], float(self.island_radii[0]))
+        f = sd_sphere(x, y, z, self.island_centers[0], float(self.island_radii[0]))
         for c, r in zip(self.island_centers[1:], self.island_radii[1:], strict=True):
-            f = _smin(f, _sd_sphere(x, y, z, c, float(r)), 1.0)
+            f = smooth_min(f, sd_sphere(x, y, z, c, float(r)), 1.0)
         return f
 
     def field(self, x, y, z) -> np.ndarray:
