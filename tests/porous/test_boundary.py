@@ -27,13 +27,13 @@ CASES = [
 
 
 @pytest.fixture(scope="module")
-def solid():
-    return blob_solid(H)
+def solid(blob_04):
+    return blob_04  # H = 0.4
 
 
 @pytest.fixture(scope="module")
-def region(solid):
-    return flange_region(solid)
+def region(blob_04):
+    return flange_region(blob_04)
 
 
 @pytest.mark.parametrize("params", CASES, ids=[c["architecture"] for c in CASES])

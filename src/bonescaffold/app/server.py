@@ -310,41 +310,10 @@ class StudioApp:
             )
             self.graded = gui.add_checkbox("grade the size with distance to the bone", False)
             self.graded.on_update(self._on_grading_toggle)
-            gk = self._grading_key
-            self._slider(
-                gk("at_bone"),
-                "at the bone (mm)",
-                0.2,
-                5.0,
-                0.05,
-                self._grading_read("at_bone", 1.2),
-            )
-            self._slider(gk("far"), "far (mm)", 0.2, 5.0, 0.05, self._grading_read("far", 0.8))
-            self._slider(
-                gk("distance"), "over (mm)", 1.0, 40.0, 0.5, self._grading_read("distance", 10.0)
-            )
+            self._grading_sliders("grading", "", (0.2, 5.0, 0.05), (1.2, 0.8))
             self.cell_graded = gui.add_checkbox("grade the cell with distance to the bone", False)
             self.cell_graded.on_update(self._on_cell_grading_toggle)
-            ck = self._cell_grading_key
-            self._slider(
-                ck("at_bone"),
-                "cell at the bone (mm)",
-                1.0,
-                15.0,
-                0.1,
-                self._cell_grading_read("at_bone", 4.0),
-            )
-            self._slider(
-                ck("far"), "cell far (mm)", 1.0, 15.0, 0.1, self._cell_grading_read("far", 8.0)
-            )
-            self._slider(
-                ck("distance"),
-                "cell over (mm)",
-                1.0,
-                40.0,
-                0.5,
-                self._cell_grading_read("distance", 10.0),
-            )
+            self._grading_sliders("cell_grading", "cell ", (1.0, 15.0, 0.1), (4.0, 8.0))
             self._refusal_slot("porous")
         with tabs.add_tab("View"):
             self.show_bone = gui.add_checkbox("bone", True)
@@ -488,38 +457,32 @@ class StudioApp:
 
         return read
 
-    def _grading_key(self, name: str) -> Callable[[], str | None]:
+    def _grading_sliders(self, field: str, prefix: str, limits, defaults) -> None:
+        """The three sliders of a grading table (``grading``: the size; ``cell_grading``: the
+        cell): at the bone, far, and over what distance."""
+        lo, hi, step = limits
+        key, read = self._grading_key, self._grading_read
+        self._slider(key(field, "at_bone"), f"{prefix}at the bone (mm)", lo, hi, step,
+                     read(field, "at_bone", defaults[0]))  # fmt: skip
+        self._slider(key(field, "far"), f"{prefix}far (mm)", lo, hi, step,
+                     read(field, "far", defaults[1]))  # fmt: skip
+        self._slider(key(field, "distance"), f"{prefix}over (mm)", 1.0, 40.0, 0.5,
+                     read(field, "distance", 10.0))  # fmt: skip
+
+    def _grading_key(self, field: str, name: str) -> Callable[[], str | None]:
         def key():
             b = self.porous_body.value
             p = self.studio.recipe.porous.get(b)
-            return None if p is None or p.grading is None else f"porous.{b}.grading.{name}"
+            return None if p is None or getattr(p, field) is None else f"porous.{b}.{field}.{name}"
 
         return key
 
-    def _cell_grading_key(self, name: str) -> Callable[[], str | None]:
-        def key():
-            b = self.porous_body.value
-            p = self.studio.recipe.porous.get(b)
-            if p is None or p.cell_grading is None:
-                return None
-            return f"porous.{b}.cell_grading.{name}"
-
-        return key
-
-    def _cell_grading_read(self, name: str, default) -> Callable:
+    def _grading_read(self, field: str, name: str, default) -> Callable:
         def read(r):
             b = self.porous_body.value if hasattr(self, "porous_body") else "a"
             p = r.porous.get(b)
-            g = None if p is None else p.cell_grading
+            g = None if p is None else getattr(p, field)
             return default if g is None else getattr(g, name)
-
-        return read
-
-    def _grading_read(self, name: str, default) -> Callable:
-        def read(r):
-            b = self.porous_body.value if hasattr(self, "porous_body") else "a"
-            p = r.porous.get(b)
-            return default if p is None or p.grading is None else getattr(p.grading, name)
 
         return read
 

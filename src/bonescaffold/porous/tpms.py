@@ -306,6 +306,24 @@ def distance_table(kind: str, n: int, reach_cells: float) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def _lookup(table, n, gx, gy, gz):  # pragma: no cover - jitted
+    """Periodic trilinear lookup of the table at cell coordinates (gx, gy, gz) × n."""
+    fx, fy, fz = np.floor(gx), np.floor(gy), np.floor(gz)
+    tx, ty, tz = gx - fx, gy - fy, gz - fz
+    i0 = int(fx) % n
+    j0 = int(fy) % n
+    k0 = int(fz) % n
+    i1, j1, k1 = (i0 + 1) % n, (j0 + 1) % n, (k0 + 1) % n
+    c00 = table[i0, j0, k0] * (1 - tz) + table[i0, j0, k1] * tz
+    c01 = table[i0, j1, k0] * (1 - tz) + table[i0, j1, k1] * tz
+    c10 = table[i1, j0, k0] * (1 - tz) + table[i1, j0, k1] * tz
+    c11 = table[i1, j1, k0] * (1 - tz) + table[i1, j1, k1] * tz
+    c0 = c00 * (1 - ty) + c01 * ty
+    c1 = c10 * (1 - ty) + c11 * ty
+    return c0 * (1 - tx) + c1 * tx
+
+
 @njit(cache=True, parallel=True)
 def _sheet(
     solid, offset, h, band, table, cell, rot, origin, half_t, graded, out
@@ -327,41 +345,11 @@ def _sheet(
                 gx = (rot[0, 0] * x + rot[0, 1] * y + rot[0, 2] * z) * inv
                 gy = (rot[1, 0] * x + rot[1, 1] * y + rot[1, 2] * z) * inv
                 gz = (rot[2, 0] * x + rot[2, 1] * y + rot[2, 2] * z) * inv
-                fx, fy, fz = np.floor(gx), np.floor(gy), np.floor(gz)
-                tx, ty, tz = gx - fx, gy - fy, gz - fz
-                i0 = int(fx) % n
-                j0 = int(fy) % n
-                k0 = int(fz) % n
-                i1, j1, k1 = (i0 + 1) % n, (j0 + 1) % n, (k0 + 1) % n
-                c00 = table[i0, j0, k0] * (1 - tz) + table[i0, j0, k1] * tz
-                c01 = table[i0, j1, k0] * (1 - tz) + table[i0, j1, k1] * tz
-                c10 = table[i1, j0, k0] * (1 - tz) + table[i1, j0, k1] * tz
-                c11 = table[i1, j1, k0] * (1 - tz) + table[i1, j1, k1] * tz
-                c0 = c00 * (1 - ty) + c01 * ty
-                c1 = c10 * (1 - ty) + c11 * ty
-                d = abs(c0 * (1 - tx) + c1 * tx) * cell
+                d = abs(_lookup(table, n, gx, gy, gz)) * cell
                 v = d - (half_t[i, j, k] if graded else half_t[0, 0, 0])
                 if s > v:
                     v = s
                 out[i, j, k] = min(band, max(-band, v))
-
-
-@njit(cache=True, inline="always")
-def _lookup(table, n, gx, gy, gz):  # pragma: no cover - jitted
-    """Periodic trilinear lookup of the table at cell coordinates (gx, gy, gz) × n."""
-    fx, fy, fz = np.floor(gx), np.floor(gy), np.floor(gz)
-    tx, ty, tz = gx - fx, gy - fy, gz - fz
-    i0 = int(fx) % n
-    j0 = int(fy) % n
-    k0 = int(fz) % n
-    i1, j1, k1 = (i0 + 1) % n, (j0 + 1) % n, (k0 + 1) % n
-    c00 = table[i0, j0, k0] * (1 - tz) + table[i0, j0, k1] * tz
-    c01 = table[i0, j1, k0] * (1 - tz) + table[i0, j1, k1] * tz
-    c10 = table[i1, j0, k0] * (1 - tz) + table[i1, j0, k1] * tz
-    c11 = table[i1, j1, k0] * (1 - tz) + table[i1, j1, k1] * tz
-    c0 = c00 * (1 - ty) + c01 * ty
-    c1 = c10 * (1 - ty) + c11 * ty
-    return c0 * (1 - tx) + c1 * tx
 
 
 @njit(cache=True, parallel=True)
