@@ -681,17 +681,25 @@ class StudioApp:
         )
         self._sync_controls()
 
-    def _on_pore_toggle(self, event) -> None:
-        """A pore-diameter target solves the cell size (the seed spacing for Voronoi) in
-        place of the one given; off again, the cell (seed count) is given."""
+    def _porous_table(self, event):
+        """(body, its porous params, their table without unset keys) for a toggle the
+        browser changed; None (the controls put back) for the app's own or a solid body."""
         if event.client is None:
-            return
+            return None
         b = self.porous_body.value
         p = self.studio.recipe.porous.get(b)
         if p is None:
             self._sync_controls()
+            return None
+        return b, p, {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+
+    def _on_pore_toggle(self, event) -> None:
+        """A pore-diameter target solves the cell size (the seed spacing for Voronoi) in
+        place of the one given; off again, the cell (seed count) is given."""
+        table = self._porous_table(event)
+        if table is None:
             return
-        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+        b, p, d = table
         d.pop("grading", None)
         if p.grading is not None:
             d[p.size_name] = self._resolvable(1.0)
@@ -706,14 +714,10 @@ class StudioApp:
         self._sync_controls()
 
     def _on_grading_toggle(self, event) -> None:
-        if event.client is None:
+        table = self._porous_table(event)
+        if table is None:
             return
-        b = self.porous_body.value
-        p = self.studio.recipe.porous.get(b)
-        if p is None:
-            self._sync_controls()
-            return
-        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+        b, p, d = table
         if self.graded.value:
             d.pop(p.size_name, None)
             d.pop("porosity", None)
@@ -733,14 +737,10 @@ class StudioApp:
     def _on_cell_grading_toggle(self, event) -> None:
         """On: the cell (seed spacing) grows from the one given at the bone to twice it over
         10 mm; off: the cell (seed count) is given again."""
-        if event.client is None:
+        table = self._porous_table(event)
+        if table is None:
             return
-        b = self.porous_body.value
-        p = self.studio.recipe.porous.get(b)
-        if p is None:
-            self._sync_controls()
-            return
-        d = {k: v for k, v in p.model_dump(mode="json").items() if v is not None}
+        b, p, d = table
         if self.cell_graded.value:
             start = p.cell_size or 4.0
             for k in ("cell_size", "n_random", "seeds_per_cm3", "seed_spacing_mm",
