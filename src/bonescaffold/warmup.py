@@ -4,7 +4,7 @@ The kernels are compiled on first use and cached on disk (``cache=True``). A new
 that compilation on its first design (minutes on two cores), one kernel after the other.
 :func:`warm_up` pays it up front instead, with the work split into independent parts run in
 parallel processes, each compiling its kernels by running small but real work through them
-(the same argument types as a design's): reading and remeshing a real bone, contouring and
+(the same argument types as a design's): a real bone into a level set, contouring and
 checking a mesh, the porous architectures with their evaluation, and the built-in case's
 design stages. A last pass runs the built-in case end to end at a coarse voxel in this process,
 which compiles whatever the parts did not reach and loads the rest from the cache.
@@ -25,14 +25,13 @@ from pathlib import Path
 FINAL_VOXEL_MM = 0.5
 
 
-def _remesh_a_bone() -> None:
-    """Mesh → level set (closest-point transform, sign) of the packaged tibia, and back."""
+def _bone_to_levelset() -> None:
+    """Mesh → level set (closest-point transform, sign) of the packaged tibia. (Not back: the
+    mesher is the next part's, and a kernel two parts compile at once is compiled twice.)"""
     from .cases.defect import load_tibia
-    from .kernel.filter import rebuild
     from .kernel.mesh_to_volume import mesh_to_levelset
 
-    ls = mesh_to_levelset(load_tibia(), 1.0)
-    rebuild(ls, band=3.0)
+    mesh_to_levelset(load_tibia(), 1.0)
 
 
 def _contour_and_check() -> None:
@@ -89,9 +88,10 @@ def _design_stages() -> None:
     wf.get("insertion")
 
 
-#: the parts, longest first (each is independent of the others)
+#: the parts, longest first; the first two share no kernel (they start together), the later
+#: ones find theirs cached
 PARTS: dict[str, Callable[[], None]] = {
-    "remesh a bone": _remesh_a_bone,
+    "bone to level set": _bone_to_levelset,
     "contour and check": _contour_and_check,
     "design stages": _design_stages,
     "porous patterns": _porous_patterns,
