@@ -461,6 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="voxel (mm) of the preview while a control moves",
     )  # fmt: skip
     s.set_defaults(func=cmd_app)
+    from .workflow.study import add_study_parser
+
+    add_study_parser(sub)
     return p
 
 

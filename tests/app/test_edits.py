@@ -4,19 +4,12 @@ import numpy as np
 import pydantic
 import pytest
 
-from bonescaffold.app.edits import (
-    NEW_FLANGE,
-    Placement,
-    default_roi,
-    get_key,
-    point,
-    set_key,
-    without_body_b,
-)
+from bonescaffold.app.edits import NEW_FLANGE, Placement, default_roi, point, without_body_b
 from bonescaffold.app.picking import Hit
 from bonescaffold.errors import ParameterError
 from bonescaffold.workflow.demo import phantom_recipe
 from bonescaffold.workflow.recipe import Recipe
+from bonescaffold.workflow.recipe_keys import get_key, set_key
 
 
 @pytest.fixture(scope="module")

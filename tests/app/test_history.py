@@ -2,9 +2,9 @@
 
 import pytest
 
-from bonescaffold.app.edits import set_key
 from bonescaffold.app.history import History
 from bonescaffold.workflow.recipe import Recipe
+from bonescaffold.workflow.recipe_keys import set_key
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bonescaffold.app import studio as studio_mod
-from bonescaffold.app.edits import default_roi, point, set_key
+from bonescaffold.app.edits import default_roi, point
 from bonescaffold.app.studio import Preview, Studio, Superseded
 from bonescaffold.design.frame import Cylinder
 from bonescaffold.errors import BonescaffoldError, InputError, ParameterError
@@ -21,6 +21,7 @@ from bonescaffold.mesh.core import Mesh
 from bonescaffold.mesh.io import read_mesh, write_mesh
 from bonescaffold.workflow.demo import DEMO_VOXEL_MM, example_recipe_text
 from bonescaffold.workflow.recipe import load_recipe, parse_recipe, recipe_to_toml
+from bonescaffold.workflow.recipe_keys import set_key
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 VOLUME = DATA / "vertebra_L2_verse004_seg_spineFE-benchmark.nii.gz"

@@ -18,8 +18,9 @@ import numpy as np
 from ..errors import BonescaffoldError, InputError, ParameterError
 from ..mesh.core import Mesh
 from ..workflow.recipe import Recipe, load_recipe, parse_recipe, recipe_to_toml, with_voxel
+from ..workflow.recipe_keys import set_key
 from ..workflow.run import Workflow, write_outputs
-from .edits import Placement, default_roi, set_key
+from .edits import Placement, default_roi
 from .history import History
 from .picking import Hit, RayPicker, display_mesh
 from .workdir import inside, kind_of

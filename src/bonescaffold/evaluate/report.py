@@ -28,7 +28,7 @@ import numpy as np
 from ..atomic import write_text_atomic
 
 
-def _png_uri(data: bytes) -> str:
+def png_uri(data: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
@@ -138,7 +138,7 @@ def write_report(
         [(k, f"{v:.2f}") for k, v in doc.get("timings_s", {}).items()], ("stage", "s")
     )
     figs = "".join(
-        f'<figure><img src="{_png_uri(data)}" alt="{html.escape(title)}">'
+        f'<figure><img src="{png_uri(data)}" alt="{html.escape(title)}">'
         f"<figcaption>{html.escape(title)}</figcaption></figure>"
         for title, data in images.items()
     )
