@@ -324,3 +324,15 @@ def test_save_export_and_open_another_entry(app):
     app._open_entry()
     assert "refused" in app.refusal_md["input"].content
     assert app.studio.recipe.input.mesh is not None
+
+
+def test_results_show_both_pore_means(app):
+    _from_browser(app.porous_body, "a")
+    _from_browser(app.arch, "gyroid")
+    _settle(app)
+    text = app.results_md.content
+    row = next(line for line in text.splitlines() if "a gyroid" in line)
+    assert "(" in row and "mm" in row, row  # all pores, and the whole cells in brackets
+    assert "wholly inside" in text
+    _from_browser(app.arch, "none (solid)")
+    _settle(app)

@@ -1252,8 +1252,7 @@ class StudioApp:
 
     def _draw_results(self, prev: Preview) -> None:
         rows = [
-            "| body | triangles | printable | porosity | mean pore Ø (whole cells) | connected "
-            "| thinnest |",
+            "| body | triangles | printable | porosity | pore Ø | connected | thinnest |",
             "|---|---|---|---|---|---|---|",
         ]
         nozzle = prev.recipe.evaluation.nozzle_mm
@@ -1270,7 +1269,7 @@ class StudioApp:
             pores = ev["pores"].effective_diameter_mm
             mean = f"{pores.mean():.2f} mm" if len(pores) else "no pore"
             whole = ev.get("pore_diameter_whole_cells_mm")
-            mean += f" ({whole:.2f} mm)" if whole is not None else " (no whole cell)"
+            mean += f" ({whole:.2f})" if whole is not None else " (no whole cell)"
             t = ev["min_thickness_mm"]
             thin = f"{t:.2f} mm" + (" **< nozzle**" if t < nozzle else "")
             rows.append(f"| {b} solid | {m.n_faces:,} | {ok} | | | | |")
@@ -1283,7 +1282,11 @@ class StudioApp:
             if not prev.draft
             else "\n\n(draft: porous bodies and evaluation follow when the control rests)"
         )
-        self.results_md.content = "\n".join(rows) + f"\n\nnozzle {nozzle:g} mm" + note
+        legend = (
+            f"\n\npore Ø: the mean over all pores (in brackets: over the cells wholly inside "
+            f"the body, what a pore-diameter target meets); nozzle {nozzle:g} mm"
+        )
+        self.results_md.content = "\n".join(rows) + legend + note
         if not prev.draft:
             self._draw_histogram(prev)
 
