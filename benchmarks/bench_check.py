@@ -20,7 +20,11 @@ import numpy as np
 from skimage.measure import marching_cubes
 
 from bonescaffold.mesh import check as C
+from bonescaffold.mesh import intersection as X
+from bonescaffold.mesh import topology as T
 from bonescaffold.mesh.core import Mesh
+from bonescaffold.mesh.predicates import zero_area_faces
+from bonescaffold.mesh.weld import weld_vertices
 
 
 def bumpy_sphere(n: int, cut: bool = False) -> Mesh:
@@ -53,22 +57,22 @@ def phases(mesh: Mesh) -> dict[str, tuple[float, float]]:
         t[name] = (now[0] - clock[0], now[1] - clock[1])
         clock[:] = now
 
-    wv, wf = C.weld_vertices(mesh.vertices, mesh.faces)
+    wv, wf = weld_vertices(mesh.vertices, mesh.faces)
     tick("weld")
-    topo = C._edge_topology(wf, wv)
-    C._short_edge_faces(wf, topo, topo.edge_length, 1e-4)
+    topo = T.edge_topology(wf, wv)
+    T.short_edge_faces(wf, topo, topo.edge_length, 1e-4)
     tick("edges")
-    zero = C._zero_area_faces(wv, wf)
+    zero = zero_area_faces(wv, wf)
     tick("zero-area")
-    C._vertex_fans(wf, topo, len(wv))
+    T.vertex_fans(wf, topo, len(wv))
     tick("fans")
-    C._shell_count(wf, topo)
-    C._vertex_component_count(wf, len(wv))
+    T.shell_count(wf, topo)
+    T.vertex_component_count(wf, len(wv))
     tick("shells")
-    C._duplicate_faces(wf, len(wv))
+    T.duplicate_faces(wf, len(wv))
     tick("duplicates")
-    lo, hi, ext = C._face_boxes(wv, wf)
-    plan = C._grid_plan(lo, hi, ext)
+    lo, hi, ext = X._face_boxes(wv, wf)
+    plan = X._grid_plan(lo, hi, ext)
     tick("si: boxes")
     geo = (wv, wf, zero, lo, hi, plan.levels)
     grid_w = grid_c = scan_w = scan_c = 0.0
@@ -77,11 +81,11 @@ def phases(mesh: Mesh) -> dict[str, tuple[float, float]]:
         inv = 1.0 / (plan.base_cell * 2.0 ** int(level))
         dims = np.floor(plan.span * inv).astype(np.int64) + 1
         w0, c0 = time.perf_counter(), time.process_time()
-        keys, tris = C._grid_entries(lo, hi, plan.levels, int(level), plan.origin, inv, dims)
+        keys, tris = X._grid_entries(lo, hi, plan.levels, int(level), plan.origin, inv, dims)
         bits = max(1, int(np.ceil(np.log2(max(len(keys) // 4, 2)))))
-        grid = C._bucket_sort(keys, tris, bits)
+        grid = X._bucket_sort(keys, tris, bits)
         w1, c1 = time.perf_counter(), time.process_time()
-        found, tested = C._scan_all(geo, (int(level), plan.origin, inv, dims), grid, True)
+        found, tested = X._scan_all(geo, (int(level), plan.origin, inv, dims), grid, True)
         w2, c2 = time.perf_counter(), time.process_time()
         grid_w, grid_c = grid_w + w1 - w0, grid_c + c1 - c0
         scan_w, scan_c = scan_w + w2 - w1, scan_c + c2 - c1

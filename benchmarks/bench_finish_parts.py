@@ -1,7 +1,7 @@
 """Two steps every edit runs, each against a plain baseline in the same run, on the phantom's
 demo recipe (two bodies, two flanges) at 0.4 / 0.3 / 0.2 mm:
 
-- the flange plate's layer (``flanges._plate_layer``): heights bounded from a coarse lattice
+- the flange plate's layer (``flanges.plate_layer``): heights bounded from a coarse lattice
   and measured exactly only near the upper face, against an exact nearest-site query of
   every candidate sample (same signs everywhere, same values within a voxel of the face);
 - the small-component test of the finished bodies (``components.small_component_mask``):
@@ -29,18 +29,18 @@ def _plate_inputs(wf, r) -> list:
     from bonescaffold.design import flanges
 
     out = []
-    orig = flanges._plate_layer
+    orig = flanges.plate_layer
 
     def grab(sup, sites, tube, t):
         out.append((sup, sites, tube, t))
         return orig(sup, sites, tube, t)
 
-    flanges._plate_layer = grab
+    flanges.plate_layer = grab
     try:
         for i in range(len(r.flange)):
             wf.get(f"flange_{i}")
     finally:
-        flanges._plate_layer = orig
+        flanges.plate_layer = orig
     return out
 
 
@@ -96,7 +96,7 @@ def main() -> None:
         for k, (sup, sites, tube, t) in enumerate(_plate_inputs(wf, r)):
             tb, tn, ref, new = _timed(
                 lambda sup=sup, sites=sites, tube=tube, t=t: _plate_baseline(sup, sites, tube, t),
-                lambda sup=sup, sites=sites, tube=tube, t=t: flanges._plate_layer(
+                lambda sup=sup, sites=sites, tube=tube, t=t: flanges.plate_layer(
                     sup, sites, tube, t
                 ),
             )

@@ -91,7 +91,12 @@ def run_dask(study, out: Path, workers: int) -> tuple[float, float, list[dict]]:
     with st.connect(workers=workers) as (client, threads):
         client.wait_for_workers(workers)
         t1 = time.perf_counter()
-        res = st.run_study(study, out, client=client, threads=threads, quiet=True)
+        res = st.run_study(
+            study,
+            out,
+            client=client,
+            threads=threads,
+        )
         t2 = time.perf_counter()
     return t1 - t0, t2 - t1, res.rows
 

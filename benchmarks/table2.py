@@ -1,7 +1,7 @@
 """The paper's Table 2 on the paper-scale case: 12 porous scaffolds, ours beside the paper's.
 
 The case is :func:`bonescaffold.cases.femur_malunion.femur_malunion` (a real femur, malunited,
-with two defects; seed 0) designed by :func:`~bonescaffold.cases.femur_malunion.femur_recipe`
+with two defects; seed 0) designed by :func:`~bonescaffold.workflow.demo.femur_recipe`
 into two bodies, A (lateral approach) and B (anterior), with the paper's clearance of −0.1 mm.
 Each of the paper's six architectures is built on both bodies by the workflow's own stages
 (porous conversion with the flanges kept solid, mesh, printability check, evaluation):
@@ -269,8 +269,9 @@ def main() -> int:
 
     from machine import cpu_check, describe
 
-    from bonescaffold.cases.femur_malunion import femur_malunion, femur_recipe
+    from bonescaffold.cases.femur_malunion import femur_malunion
     from bonescaffold.mesh.io import write_mesh
+    from bonescaffold.workflow.demo import femur_recipe
     from bonescaffold.workflow.run import Workflow
 
     names = list(CONFIGS) if args.only is None else args.only.split(",")

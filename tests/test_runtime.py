@@ -8,7 +8,6 @@ import numba
 import pytest
 
 import bonescaffold  # noqa: F401  (the import applies the threading-layer priority)
-from bonescaffold import runtime
 
 
 def test_openmp_comes_first_unless_the_user_chose():
@@ -24,13 +23,31 @@ def test_the_environment_overrides_the_threading_layer():
     assert out.stdout.strip() == "workqueue"
 
 
-def test_freed_blocks_are_kept_on_glibc_and_the_opt_out_is_honoured(monkeypatch):
+_HEAP_CHILD = """
+from bonescaffold import runtime
+runtime.tune_allocation()
+print(runtime.prefault(2**20))
+"""
+
+
+def _prefault_seconds(malloc: str | None) -> float:
+    """What ``prefault`` of 1 MB returns in a fresh process after ``tune_allocation`` (the
+    heap settings are process state), with ``BONESCAFFOLD_MALLOC`` set to ``malloc``."""
+    env = {k: v for k, v in os.environ.items() if k != "BONESCAFFOLD_MALLOC"}
+    if malloc is not None:
+        env["BONESCAFFOLD_MALLOC"] = malloc
+    out = subprocess.run(
+        [sys.executable, "-c", _HEAP_CHILD], env=env, capture_output=True, text=True, check=True
+    )
+    return float(out.stdout)
+
+
+def test_freed_blocks_are_kept_on_glibc_and_the_opt_out_is_honoured():
     import platform
 
-    if platform.libc_ver()[0] == "glibc":
-        assert runtime._keep_freed_blocks()
-    monkeypatch.setenv("BONESCAFFOLD_MALLOC", "system")
-    assert not runtime._keep_freed_blocks()
+    # prefault maps ahead (and takes time) only where the heap keeps freed blocks
+    assert (_prefault_seconds(None) > 0.0) == (platform.libc_ver()[0] == "glibc")
+    assert _prefault_seconds("system") == 0.0
 
 
 _PREFAULT_CHILD = """

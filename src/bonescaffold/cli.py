@@ -42,6 +42,82 @@ class Progress:
             print(f" {dt:.2f} s", file=sys.stderr, flush=True)
 
 
+class StageProgress:
+    """``run_recipe``'s progress hooks: one line per stage on stderr, with its duration."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+        self.open: str | None = None  # the stage whose line is open
+
+    def start(self, name: str) -> None:
+        if not self.quiet:
+            print(f"  {name} ...", end="", file=sys.stderr, flush=True)
+            self.open = name
+
+    def done(self, name: str, dt: float) -> None:
+        if not self.quiet:
+            print(f" {dt:.2f} s", file=sys.stderr, flush=True)
+            self.open = None
+
+    def stopped(self) -> None:
+        """End the open line, so that an error is a line of its own."""
+        if self.open is not None:
+            print(" stopped", file=sys.stderr, flush=True)
+            self.open = None
+
+    @contextlib.contextmanager
+    def run(self) -> Iterator[dict]:
+        """The hooks to pass to ``run_recipe``; the open line is ended if it raises."""
+        try:
+            yield {"on_start": self.start, "on_done": self.done}
+        except BaseException:
+            self.stopped()
+            raise
+
+
+def _table(rows: list[tuple], header: tuple) -> str:
+    cols = list(zip(header, *rows, strict=True))
+    widths = [max(len(str(c)) for c in col) for col in cols]
+    line = "  ".join(f"{h:<{w}}" for h, w in zip(header, widths, strict=True))
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(f"{str(c):<{w}}" for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(out)
+
+
+def print_summary(report: dict, out: Path, seconds: float) -> None:
+    """The run's table: a row per body, the insertion order, the warnings, where to look."""
+    rows = []
+    for name, b in report["bodies"].items():
+        pd = b.get("pore_diameter_mm") or {}
+        rows.append(
+            (
+                name,
+                b.get("architecture", "solid"),
+                f"{b['solid_volume_mm3']:.0f}",
+                f"{100 * b['porosity']:.1f}" if b.get("porosity") is not None else "-",
+                f"{pd['mean']:.2f}" if pd.get("n") else "-",
+                f"{b['triangles']:,}",
+                "yes" if b["printability"]["printable"] else "NO",
+                f"{b['insertion_max_overlap_mm3']:.3f}",
+            )
+        )
+    head = ("body", "architecture", "solid mm3", "porosity %", "pore mm", "triangles",
+            "printable", "max overlap mm3")  # fmt: skip
+    print(_table(rows, head))
+    print(f"insertion order: {' then '.join(report['order'])}")
+    for w in report.get("warnings", []):
+        print(f"warning: {w}")
+    print(f"outputs in {out}/ ({seconds:.1f} s); open {out}/report.html")
+
+
+def _run_and_summarise(run, args: argparse.Namespace, *a, **kw) -> int:
+    """Run ``run(*a, **kw, on_start=..., on_done=...)`` with progress lines, print its summary."""
+    with StageProgress(args.quiet).run() as hooks:
+        res = run(*a, **kw, **hooks)
+    print_summary(res.report, res.out, res.seconds)
+    return 0
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -247,7 +323,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe)
     if args.voxel is not None:  # validated as if the recipe said it
         recipe = with_voxel(recipe, args.voxel, args.recipe)
-    return run_recipe(recipe, args.out, quiet=args.quiet, cache=not args.no_cache)
+    return _run_and_summarise(run_recipe, args, recipe, args.out, cache=not args.no_cache)
 
 
 def cmd_warmup(args: argparse.Namespace) -> int:
@@ -263,13 +339,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    if args.case == "femur":
-        from .cases.femur_malunion import run_femur_demo
+    from .workflow.demo import run_demo, run_femur_demo
 
-        return run_femur_demo(Path(args.out), voxel=args.voxel, quiet=args.quiet)
-    from .workflow.demo import run_demo
-
-    return run_demo(Path(args.out), voxel=args.voxel, quiet=args.quiet)
+    run = run_femur_demo if args.case == "femur" else run_demo
+    return _run_and_summarise(run, args, Path(args.out), voxel=args.voxel)
 
 
 def cmd_app(args: argparse.Namespace) -> int:
@@ -324,6 +397,131 @@ def cmd_app(args: argparse.Namespace) -> int:
 
 
 # parser ------------------------------------------------------------------------------------
+def cmd_study_init(args: argparse.Namespace) -> int:
+    """``bonescaffold study init STUDY.toml``: write the commented example."""
+    from .atomic import write_text_atomic
+    from .workflow.study import example_study_text
+
+    path = Path(args.path)
+    if path.exists() and not args.force:
+        raise BonescaffoldError("already exists (pass --force to overwrite)", path)
+    write_text_atomic(path, example_study_text())
+    print(f"wrote {path}: the phantom × 4 configurations; `bonescaffold study {path} --out DIR`")
+    return 0
+
+
+@contextlib.contextmanager
+def _design_bar(quiet: bool):
+    """A progress bar over a study's designs on stderr (none when quiet)."""
+    from tqdm import tqdm
+
+    bar = None
+
+    def update(done: int, total: int, counts: dict[str, int]) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, desc="designs", unit="design", disable=quiet,
+                       file=sys.stderr, dynamic_ncols=True)  # fmt: skip
+        bar.set_postfix(counts, refresh=False)
+        bar.n = done
+        bar.refresh()
+
+    try:
+        yield update
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    """``bonescaffold study STUDY.toml --out DIR``: run the study, print its summary."""
+    if args.target == "init":
+        if args.path is None:
+            raise ParameterError("bonescaffold study init STUDY.toml: name the file to write")
+        return cmd_study_init(args)
+    if args.path is not None:
+        raise ParameterError(f"unexpected argument {args.path!r} (study STUDY.toml --out DIR)")
+    if args.out is None:
+        raise ParameterError("bonescaffold study STUDY.toml: --out DIR is required")
+    if args.retries < 0:
+        raise ParameterError(f"--retries must be at least 0, got {args.retries}")
+    from .workflow.study import load_study, run_study
+
+    study = load_study(args.target, voxel=args.voxel)
+    with _design_bar(getattr(args, "quiet", False)) as on_progress:
+        res = run_study(
+            study, args.out, scheduler=args.scheduler, workers=args.workers,
+            cache=not args.no_cache, cache_dir=args.cache_dir, retries=args.retries,
+            on_progress=on_progress,
+        )  # fmt: skip
+    out = Path(args.out)
+    print(
+        f"{len(res.rows)} designs: {res.count('ok')} ok, {res.count('refused')} refused, "
+        f"{res.count('error')} errors ({len(res.computed)} run now, {len(res.reused)} already "
+        f"done; {res.seconds:.1f} s)"
+    )
+    for r in res.rows:
+        if r["outcome"] != "ok":
+            print(f"  {r['case']}/{r['design']} {r['outcome']}: {r['reason']}")
+    print(f"results in {out}/results.csv, {out}/results.parquet; open {out}/study.html")
+    return 0
+
+
+def add_study_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``study`` (and ``study init``) to the ``bonescaffold`` command's subparsers."""
+    from .workflow.study import DEFAULT_RETRIES
+
+    s = subparsers.add_parser(
+        "study",
+        help="run a design study (cases × configurations) on Dask; `study init` writes one",
+        description="`bonescaffold study init STUDY.toml` writes a commented example; "
+        "`bonescaffold study STUDY.toml --out DIR` runs every design not done yet.",
+    )
+    s.add_argument("target", metavar="STUDY.toml | init", help="the study file, or `init`")
+    s.add_argument("path", nargs="?", default=None, help="with init: the study file to write")
+    s.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="the study's output folder"
+    )
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="local cluster workers (default: one per core)",
+    )
+    s.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="a running Dask scheduler's address (tcp://host:8786) instead",
+    )
+    s.add_argument(
+        "--voxel",
+        type=float,
+        default=None,
+        metavar="V",
+        help="every design at this voxel (mm), after the configurations",
+    )
+    s.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the stage cache the tasks share (default: DIR/.cache)",
+    )
+    s.add_argument("--no-cache", action="store_true", help="no stage cache")
+    s.add_argument(
+        "--retries",
+        type=int,
+        default=DEFAULT_RETRIES,
+        metavar="N",
+        help="Dask retries of a task that crashed (not of a refusal)",
+    )
+    s.add_argument("--force", action="store_true", help="with init: overwrite the file")
+    s.set_defaults(func=cmd_study)
+    return s
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bonescaffold",
@@ -461,8 +659,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="voxel (mm) of the preview while a control moves",
     )  # fmt: skip
     s.set_defaults(func=cmd_app)
-    from .workflow.study import add_study_parser
-
     add_study_parser(sub)
     return p
 

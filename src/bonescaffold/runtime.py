@@ -6,7 +6,7 @@ each page can cost more than the computation (``benchmarks/bench_alloc.py``):
 * **Huge-page hint.** NumPy asks the kernel for transparent huge pages on every large array
   (``madvise``). Where the kernel compacts memory synchronously for that (``defrag =
   madvise``, the default on many distributions and on our CI machines), a fresh 100 MB grid
-  costs ~0.2 s of page faults instead of ~0.04 s. We turn the hint off.
+  costs several times more in page faults than without the hint. We turn the hint off.
   ``BONESCAFFOLD_HUGEPAGES=1`` keeps NumPy's default.
 * **Freed grids are kept for reuse.** glibc serves every block over 32 MB with its own
   ``mmap`` and returns it to the kernel on ``free``. The next grid of that size is then
@@ -17,15 +17,15 @@ each page can cost more than the computation (``benchmarks/bench_alloc.py``):
 * **Pre-faulted heap for an editing session** (:func:`prefault`, called by
   :meth:`bonescaffold.workflow.run.Workflow.warm_up`). The results an edit keeps (new bodies,
   shadows, finished solids: ~240 MB for a two-body edit at 0.2 mm) are new memory until the
-  result cache reaches its budget and starts recycling old results. On this machine a first
-  touch costs 2–13 µs a page, 0.1–0.8 s for those 240 MB. Touching that headroom once, up
-  front, in one sequential pass (~0.4–1.3 s per GB) and leaving it free in the heap moves
-  that cost out of the edits.
+  result cache reaches its budget and starts recycling old results, and on a virtual machine
+  a first touch of a page is slow. Touching that headroom once, up front, in one sequential
+  pass (much faster per page than scattered first touches) and leaving it free in the heap
+  moves that cost out of the edits.
 
 One setting is about threads: our kernels open a parallel region per slice or per pass,
 hundreds per stage. OpenMP starts a region in a fraction of TBB's time, and the line-march
-sweep runs in 0.06 s with OpenMP, 0.09 s with TBB and 0.12 s with Numba's workqueue. So
-OpenMP comes first in Numba's threading-layer priority, then TBB, then workqueue. It is
+sweep runs fastest with OpenMP, then TBB, then Numba's workqueue (``docs/performance.md``).
+So OpenMP comes first in Numba's threading-layer priority, then TBB, then workqueue. It is
 applied when bonescaffold is imported; ``NUMBA_THREADING_LAYER`` (or ``..._PRIORITY``) in
 the environment wins. GNU OpenMP is thread-safe but not fork-safe: a program that forks
 worker processes after running our kernels should use the ``spawn`` start method (or set

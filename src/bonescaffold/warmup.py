@@ -88,8 +88,8 @@ def _design_stages() -> None:
     wf.get("insertion")
 
 
-#: the parts, longest first; the first two share no kernel (they start together), the later
-#: ones find theirs cached
+#: the parts, longest first; the first two share only the small vertex weld (they start
+#: together), the later ones find theirs cached
 PARTS: dict[str, Callable[[], None]] = {
     "bone to level set": _bone_to_levelset,
     "contour and check": _contour_and_check,

@@ -101,12 +101,28 @@ def test_engine_refusal_keeps_last_design_and_recovers(app):
     assert app.studio.last.recipe == app.studio.recipe
 
 
-def test_engine_refusal_named_only_in_its_message_goes_to_its_group(app):
-    from bonescaffold.app.server import _group_of, _refusal_key
+def test_engine_refusal_named_only_in_its_message_goes_to_its_group(app, monkeypatch):
     from bonescaffold.errors import ParameterError
 
     err = ParameterError("body b, finish: key clearance_mm: body b is (nearly) empty")
-    assert _group_of(_refusal_key(err)) == "clearance_mm"
+    assert err.full_key is None  # the recipe key is only spelled in the message
+    good = app.studio.last
+
+    def refuse(*args, **kwargs):
+        raise err
+
+    with monkeypatch.context() as mp:  # the engine refuses the next design
+        mp.setattr(app.studio, "compute", refuse)
+        app.recompute(draft=False)
+        _settle(app)
+        assert set(_refusals(app)) == {"clearance_mm"}
+        assert "is (nearly) empty" in app.refusal_md["clearance_mm"].content
+        assert "last good design stays" in app.status.content
+        assert app.studio.last is good
+    app.recompute(draft=False)
+    _settle(app)
+    assert _refusals(app) == {}
+    assert app.status.content.startswith("**design**")
 
 
 def test_second_approach_off_and_on(app):

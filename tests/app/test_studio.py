@@ -11,7 +11,6 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from bonescaffold.app import studio as studio_mod
 from bonescaffold.app.edits import default_roi, point
 from bonescaffold.app.studio import Preview, Studio, Superseded
 from bonescaffold.design.frame import Cylinder
@@ -41,20 +40,11 @@ def opened(wd) -> Studio:
     return Studio.open(wd, draft_voxel=1.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def phantom_bone_once(opened):
-    """Studios on the phantom after the first reuse its bone surface (the same mesh the first
-    one built) instead of building the phantom again."""
-    real = studio_mod._bone_surface
-
-    def cached(recipe):
-        if recipe.input.phantom_seed == 0:
-            return opened.bone, []
-        return real(recipe)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(studio_mod, "_bone_surface", cached)
-        yield
+@pytest.fixture(scope="module")
+def phantom(opened) -> tuple[Mesh, list[int]]:
+    """The phantom's bone surface and labels as ``opened`` built them: the other studios on
+    the phantom are given them (``bone=``) instead of building the phantom again."""
+    return opened.bone, opened.labels
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +56,9 @@ def coarse(opened):
 
 
 @pytest.fixture(scope="module")
-def computed(coarse, wd):
+def computed(coarse, wd, phantom):
     """A studio on the coarse recipe and its first computation."""
-    s = Studio(coarse, wd, draft_voxel=1.0)
+    s = Studio(coarse, wd, draft_voxel=1.0, bone=phantom)
     return s, s.compute()
 
 
@@ -159,8 +149,8 @@ def test_open_a_label_volume(wd):
 
 
 # pointing, history -------------------------------------------------------------------------
-def test_two_flange_clicks_add_a_flange_and_undo_redo(coarse, wd):
-    s = Studio(coarse, wd)
+def test_two_flange_clicks_add_a_flange_and_undo_redo(coarse, wd, phantom):
+    s = Studio(coarse, wd, bone=phantom)
     s.placement.tool = "flange"
     first, none = s.click(*RAY_X)
     assert none is None
@@ -194,8 +184,8 @@ def test_two_flange_clicks_add_a_flange_and_undo_redo(coarse, wd):
     assert s.redo() is None
 
 
-def test_a_click_that_misses_the_bone_changes_nothing(coarse, wd):
-    s = Studio(coarse, wd)
+def test_a_click_that_misses_the_bone_changes_nothing(coarse, wd, phantom):
+    s = Studio(coarse, wd, bone=phantom)
     s.placement.tool = "flange"
     origin, _ = RAY_X
     assert s.click(origin, (1.0, 0.0, 0.0)) == (None, None)  # pointing away from the bone
@@ -203,8 +193,8 @@ def test_a_click_that_misses_the_bone_changes_nothing(coarse, wd):
     assert s.recipe == coarse and len(s.history.steps) == 1
 
 
-def test_roi_clicks_use_the_middle_of_the_bone(coarse, wd):
-    s = Studio(coarse, wd)
+def test_roi_clicks_use_the_middle_of_the_bone(coarse, wd, phantom):
+    s = Studio(coarse, wd, bone=phantom)
     s.placement.tool = "roi"
     low = ((200.0, 0.0, 60.0), (-1.0, 0.0, 0.0))
     high = ((200.0, 0.0, 120.0), (-1.0, 0.0, 0.0))
@@ -219,8 +209,8 @@ def test_roi_clicks_use_the_middle_of_the_bone(coarse, wd):
     assert s.history.labels()[-1] == ("ROI axis placed", True)
 
 
-def test_a_dragged_control_is_one_history_step(coarse, wd):
-    s = Studio(coarse, wd)
+def test_a_dragged_control_is_one_history_step(coarse, wd, phantom):
+    s = Studio(coarse, wd, bone=phantom)
     for v in (20.0, 21.0, 22.0):
         s.edit("roi.radius", v, dragging=True)
     assert len(s.history.steps) == 2
@@ -317,8 +307,9 @@ def test_a_superseded_computation_stops(computed):
     assert s.last is good
 
 
-def test_colliding_points(computed, coarse, wd):
-    assert Studio(coarse, wd).colliding_points("a", 5.0).shape == (0, 3)  # nothing computed
+def test_colliding_points(computed, coarse, wd, phantom):
+    fresh = Studio(coarse, wd, bone=phantom)
+    assert fresh.colliding_points("a", 5.0).shape == (0, 3)  # nothing computed
     s, _ = computed
     prev = s.compute()
     first = prev.order[0]
@@ -353,11 +344,11 @@ def test_export_writes_printable_bodies(computed, wd):
 
 
 # saving ------------------------------------------------------------------------------------
-def test_a_recipe_file_saved_unchanged_is_the_same_bytes(opened, wd):
+def test_a_recipe_file_saved_unchanged_is_the_same_bytes(opened, wd, phantom):
     r = set_key(opened.recipe, "voxel", 0.8)
     text = recipe_to_toml(r)
     (wd / "r.toml").write_bytes(text.encode("utf-8"))
-    s = Studio.open(wd, "r.toml")
+    s = Studio.open(wd, "r.toml", bone=phantom)
     assert s.recipe == r
     assert s.source == (wd / "r.toml", text)
     copy = s.save("copy.toml")
@@ -371,10 +362,10 @@ def hand_written() -> str:
     return text.replace("voxel = 0.3\n", "voxel = 0.8\n")
 
 
-def test_a_hand_written_recipe_saved_unchanged_keeps_its_comments(wd):
+def test_a_hand_written_recipe_saved_unchanged_keeps_its_comments(wd, phantom):
     text = hand_written()
     (wd / "hand.toml").write_bytes(text.encode("utf-8"))
-    s = Studio.open(wd, "hand.toml")
+    s = Studio.open(wd, "hand.toml", bone=phantom)
     assert s.recipe.voxel == 0.8
     assert s.save("hand-copy.toml").read_bytes() == text.encode("utf-8")
     # an edit undone is no change either
@@ -383,9 +374,9 @@ def test_a_hand_written_recipe_saved_unchanged_keeps_its_comments(wd):
     assert s.save("hand-copy2.toml").read_bytes() == text.encode("utf-8")
 
 
-def test_an_edited_recipe_saves_what_was_edited(wd):
+def test_an_edited_recipe_saves_what_was_edited(wd, phantom):
     (wd / "hand2.toml").write_bytes(hand_written().encode("utf-8"))
-    s = Studio.open(wd, "hand2.toml")
+    s = Studio.open(wd, "hand2.toml", bone=phantom)
     s.edit("roi.radius", 25.0)
     s.edit("flange.1", None)
     saved = s.save("edited.toml")
@@ -394,13 +385,13 @@ def test_an_edited_recipe_saves_what_was_edited(wd):
     assert s.recipe.roi.radius == 25.0 and len(s.recipe.flange) == 1
     # saving again gives the same bytes, and so does the file opened and saved unchanged
     assert s.save("edited-twice.toml").read_bytes() == saved.read_bytes()
-    again = Studio.open(wd, "edited.toml")
+    again = Studio.open(wd, "edited.toml", bone=phantom)
     assert again.recipe == s.recipe
     assert again.save("edited-again.toml").read_bytes() == saved.read_bytes()
 
 
-def test_save_refuses_names_outside_or_not_toml(coarse, wd):
-    s = Studio(coarse, wd)
+def test_save_refuses_names_outside_or_not_toml(coarse, wd, phantom):
+    s = Studio(coarse, wd, bone=phantom)
     for name in ("../outside.toml", "/tmp/outside.toml", ".hidden.toml", "design.txt", "design"):
         with pytest.raises(InputError) as exc:
             s.save(name)

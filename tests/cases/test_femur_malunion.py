@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import bonescaffold.cases.femur_malunion as fm
+import bonescaffold.workflow.demo as demo_mod
 from bonescaffold.cli import main
 from bonescaffold.errors import InputError, ParameterError
 from bonescaffold.mesh.check import check_mesh
@@ -34,10 +35,8 @@ def demo(tmp_path_factory):
 @pytest.fixture(scope="module")
 def wf(demo, case):
     """The demo's workflow over its own stage cache (nothing is recomputed)."""
-    from bonescaffold.workflow.demo import DEMO_POROUS
-
-    path = fm.case_mesh_path(demo)
-    r = fm.femur_recipe(path, voxel=H, porous=DEMO_POROUS, case=case)
+    path = demo_mod.case_mesh_path(demo)
+    r = demo_mod.femur_recipe(path, voxel=H, porous=demo_mod.DEMO_POROUS, case=case)
     return Workflow(r, cache_dir=demo / ".cache")
 
 
@@ -65,7 +64,7 @@ def test_case_is_deterministic_and_seeded(case):
     for name in ("lobes_a", "lobes_b", "bump_centers", "rotation", "shift"):
         assert np.array_equal(getattr(case.geometry, name), getattr(again.geometry, name)), name
     a = case.levelset(1.0)
-    fm._source.cache_clear()  # rasterise the real bone again
+    fm.source_levelset.cache_clear()  # rasterise the real bone again
     b = again.levelset(1.0)
     assert np.array_equal(a.offset, b.offset) and a.values.tobytes() == b.values.tobytes()
     # another seed: other defects and bumps on the same layout and ROI
@@ -100,7 +99,7 @@ def test_two_pronounced_defects_open_outwards(case):
     assert set(removed) == {"a", "b"}
     for name, v in removed.items():
         assert v > 12.0 * CM3, (name, v)  # measured 18.0 and 24.1 cm³ (seed 0)
-    src = fm._source(fm.DEFAULT_MESH_VOXEL)
+    src = fm.source_levelset(fm.DEFAULT_MESH_VOXEL)
     g = case.geometry
     for c, d in zip(case.defect_centers, case.openings, strict=True):
         f = case.field(*c)
@@ -123,16 +122,16 @@ def test_bad_input_is_one_line_naming_the_key(case, tmp_path):
     with pytest.raises(ParameterError, match="key band"):
         case.levelset(0.5, band=5.0)  # more than the real bone's 3 mm band
     with pytest.raises(InputError, match="case's bone mesh"):
-        fm.femur_recipe(tmp_path / "missing.stl", case=case)
+        demo_mod.femur_recipe(tmp_path / "missing.stl", case=case)
     path = tmp_path / "bone.stl"
     path.write_bytes(b"")  # only its existence is looked at before the run reads it
     with pytest.raises(ParameterError, match="key voxel"):
-        fm.femur_recipe(path, voxel=0.0, case=case)
+        demo_mod.femur_recipe(path, voxel=0.0, case=case)
     with pytest.raises(ParameterError, match="porous.c"):
-        fm.femur_recipe(path, case=case, porous={"c": {"architecture": "gyroid"}})
+        demo_mod.femur_recipe(path, case=case, porous={"c": {"architecture": "gyroid"}})
     err = None
     try:
-        fm.femur_recipe(path, voxel=-1.0, case=case)
+        demo_mod.femur_recipe(path, voxel=-1.0, case=case)
     except ParameterError as exc:
         err = str(exc)
     assert err is not None and "\n" not in err
@@ -150,7 +149,7 @@ def test_demo_writes_two_printable_bodies_of_paper_scale(demo):
         rep = check_mesh(read_mesh(demo / f"{stem}.stl"), max_shells=1)
         assert rep.printable and rep.shells == 1, stem
     # the case's own bone mesh next to the outputs, read back: closed, as the run read it
-    bone = read_mesh(fm.case_mesh_path(demo))
+    bone = read_mesh(demo_mod.case_mesh_path(demo))
     assert check_mesh(bone).closed and bone.n_faces > 300_000
 
 

@@ -8,6 +8,7 @@ from matplotlib.path import Path as MplPath
 
 from bonescaffold.design import cavity_fill as cf
 from bonescaffold.design.frame import Cylinder
+from bonescaffold.kernel import contour2d
 from bonescaffold.kernel.levelset import resize
 
 H = 0.25  # mm: the 2-D grid spacing of these tests
@@ -68,7 +69,7 @@ POLYS = _polygons()
 @pytest.mark.parametrize("radius", [0.0, 1.3, 4.0])
 def test_polygon_sdf_exact_within_radius_and_within_a_pixel_beyond(name, radius):
     poly = POLYS[name]
-    f = cf.polygon_sdf(GRID, GRID, poly, radius)
+    f = contour2d.polygon_sdf(GRID, GRID, poly, radius)
     ref = _brute_distance(GRID, GRID, [poly])
     near = ref < radius
     # exact (the same formula, the same minimum) within the radius
@@ -87,7 +88,7 @@ def test_polygon_sdf_exact_within_radius_and_within_a_pixel_beyond(name, radius)
 
 def test_pixels_on_vertices_and_edges_are_zero():
     poly = POLYS["grid"]
-    f = cf.polygon_sdf(GRID, GRID, poly, 2.0)
+    f = contour2d.polygon_sdf(GRID, GRID, poly, 2.0)
     ref = _brute_distance(GRID, GRID, [poly])
     on = ref == 0.0
     assert on.sum() > 100  # many pixels lie exactly on the edges
@@ -96,8 +97,8 @@ def test_pixels_on_vertices_and_edges_are_zero():
 
 def test_far_false_leaves_the_far_field_out():
     poly = POLYS["star0"]
-    full = cf.polygon_sdf(GRID, GRID, poly, 2.0)
-    band = cf.polygon_sdf(GRID, GRID, poly, 2.0, far=False)
+    full = contour2d.polygon_sdf(GRID, GRID, poly, 2.0)
+    band = contour2d.polygon_sdf(GRID, GRID, poly, 2.0, far=False)
     near = np.abs(full) < 2.0
     np.testing.assert_array_equal(band[near], full[near])
     assert np.all(band[~near] == np.inf)
@@ -105,7 +106,7 @@ def test_far_false_leaves_the_far_field_out():
 
 def test_polyline_distance_several_rings():
     rings = [POLYS["convex0"] * 0.4 + 5.0, POLYS["star1"] * 0.3 - 6.0]
-    d = cf.polyline_distance(GRID, GRID, rings, 1.5)
+    d = contour2d.polyline_distance(GRID, GRID, rings, 1.5)
     ref = _brute_distance(GRID, GRID, rings)
     near = ref < 1.5
     np.testing.assert_array_equal(d[near], ref[near])
@@ -114,9 +115,9 @@ def test_polyline_distance_several_rings():
 
 def test_hull_motion_bounds_the_field_difference():
     rng = np.random.default_rng(3)
-    a = cf._convex_hull(_star(rng, 80, False))
-    b = cf._convex_hull(_star(rng, 80, False) * 0.9 + 0.7)
-    m = cf._motion(cf._support(a), cf._support(b))
+    a = cf.convex_hull_2d(_star(rng, 80, False))
+    b = cf.convex_hull_2d(_star(rng, 80, False) * 0.9 + 0.7)
+    m = cf.hull_motion(cf.support_function(a), cf.support_function(b))
     fa = _brute_distance(GRID, GRID, [a]) * np.where(_even_odd(GRID, GRID, a), -1, 1)
     fb = _brute_distance(GRID, GRID, [b]) * np.where(_even_odd(GRID, GRID, b), -1, 1)
     diff = np.max(np.abs(fa - fb))
@@ -220,7 +221,7 @@ def test_contours_are_skimages_closed_curves(kind):
     ]
     got = [
         (c - [GRID[0], GRID[0]]) / H
-        for c in cf._contours(f, GRID[: f.shape[0]], GRID[: f.shape[1]])
+        for c in contour2d.trace_contours(f, GRID[: f.shape[0]], GRID[: f.shape[1]])
     ]
     assert len(ref) > (50 if kind == "noise" else 0)
     if kind == "plateaus":  # find_contours joins curves where they share a point: same points
@@ -231,7 +232,7 @@ def test_contours_are_skimages_closed_curves(kind):
     else:
         assert key(got) == key(ref)
     open_curves = [c for c in measure.find_contours(f, 0.0) if not np.allclose(c[0], c[-1])]
-    assert kind == "plateaus" or open_curves  # curves off the grid exist and are dropped
+    assert open_curves  # curves off the grid exist (and are dropped: compared above)
 
 
 def test_guide_planes_keep_their_bone_field(bone, cyl, guides, monkeypatch):
@@ -269,7 +270,7 @@ def _loft_reference(layers, frame, gu, gv, cyl, voxel, band):
     w = rot[2, 0] * p[:, 0] + rot[2, 1] * p[:, 1] + rot[2, 2] * p[:, 2]
     bound = np.maximum(np.maximum(-w, w - cyl.length), np.sqrt(u * u + v * v) - cyl.radius)
     ws = np.array([la.w for la in layers])
-    fills = np.stack([np.minimum(la.fill, cf._FAR) for la in layers])
+    fills = np.stack([np.minimum(la.fill, cf.FAR_MM) for la in layers])
     wc = np.clip(w, ws[0], ws[-1])
     lo = np.clip(np.searchsorted(ws, wc, side="right") - 1, 0, len(ws) - 2)
     t = (wc - ws[lo]) / (ws[lo + 1] - ws[lo])

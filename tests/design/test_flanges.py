@@ -71,7 +71,7 @@ def test_plate_layer_is_exact_near_its_upper_face(ball_and_block, thickness):
     sl = tuple(slice(pad, pad + n) for n in tube.shape)
     local = LevelSet(box.values[sl], tube.offset, H, box.band)
     sites = surface_points(box)
-    layer = flanges._plate_layer(local, sites, tube, thickness)
+    layer = flanges.plate_layer(local, sites, tube, thickness)
     cand = np.argwhere((local.values > 0) & (tube.values < local.band))
     pts = (cand + local.offset) * H
     d = cKDTree(sites).query(pts)[0]

@@ -231,7 +231,7 @@ def test_squared_edt_is_exact():
             mask[1, 1, 1] = True
         mask[[0, -1]] = mask[:, [0, -1]] = mask[:, :, [0, -1]] = False
         ref = ndimage.distance_transform_edt(mask) ** 2
-        np.testing.assert_allclose(pores._squared_edt(mask), ref, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(pores.squared_edt(mask), ref, rtol=0, atol=1e-6)
 
 
 def test_sealed_voids_and_an_open_one_next_to_a_flange():

@@ -20,7 +20,7 @@ import pytest
 import trimesh
 
 from bonescaffold.errors import InputError
-from bonescaffold.mesh import check as C
+from bonescaffold.mesh import intersection, predicates
 from bonescaffold.mesh.check import (
     PrintabilityReport,
     brute_force_pairs,
@@ -30,6 +30,7 @@ from bonescaffold.mesh.check import (
     weld_vertices,
 )
 from bonescaffold.mesh.core import Mesh
+from bonescaffold.mesh.predicates import AMBIG, WS_SIZE, o2d, o3d
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 CONTRACT_KEYS = {
@@ -472,7 +473,7 @@ def fraction_orient3d(p):
 
 def test_orientation_predicates_are_exact():
     rng = np.random.default_rng(7)
-    ws = np.empty(C._WS_SIZE)
+    ws = np.empty(WS_SIZE)
     ambiguous = 0
     for n in range(1500):
         if n % 3 == 0:  # d near the plane of a, b, c, far from the origin
@@ -488,16 +489,16 @@ def test_orientation_predicates_are_exact():
             V = np.array([a + t * b for t in rng.random(4)]) + 100.0
         V = np.ascontiguousarray(V, dtype=float)
         ref = fraction_orient3d(V)
-        assert C._o3d(V, 0, 1, 2, 3, ws) == ref
-        assert C._exact_o3d(V, 0, 1, 2, 3, ws) == ref
-        ambiguous += C._o3d(V, 0, 1, 2, 3, np.empty(0)) == C._AMBIG
+        assert o3d(V, 0, 1, 2, 3, ws) == ref
+        assert predicates._exact_o3d(V, 0, 1, 2, 3, ws) == ref
+        ambiguous += o3d(V, 0, 1, 2, 3, np.empty(0)) == AMBIG
         for k in range(3):
             i, j = (k + 1) % 3, (k + 2) % 3
             fr = [[Fraction(V[r, i]), Fraction(V[r, j])] for r in range(3)]
             det = (fr[0][0] - fr[2][0]) * (fr[1][1] - fr[2][1]) - (fr[0][1] - fr[2][1]) * (
                 fr[1][0] - fr[2][0]
             )
-            assert C._o2d(V, 0, 1, 2, k, ws) == (det > 0) - (det < 0)
+            assert o2d(V, 0, 1, 2, k, ws) == (det > 0) - (det < 0)
     assert ambiguous > 300  # the exact stage really was exercised
 
 
@@ -524,8 +525,8 @@ def test_multi_level_grid_equals_brute_force():
     )
     v, f = tri_mesh(*small, *big)
     V, F = weld_vertices(v, f)
-    lo, hi, ext = C._face_boxes(V, F)
-    assert len(np.unique(C._grid_plan(lo, hi, ext).levels)) >= 3
+    lo, hi, ext = intersection._face_boxes(V, F)
+    assert len(np.unique(intersection._grid_plan(lo, hi, ext).levels)) >= 3
     pairs, _ = self_intersecting_pairs(v, f)
     assert len(pairs) > 20
     np.testing.assert_array_equal(pairs, brute_force_pairs(v, f))

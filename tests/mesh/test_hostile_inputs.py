@@ -20,13 +20,14 @@ import pytest
 
 from bonescaffold.cli import main
 from bonescaffold.errors import InputError
-from bonescaffold.mesh import io as mio
 from bonescaffold.mesh.core import Mesh
+from bonescaffold.mesh.exchange import stl as xstl
+from bonescaffold.mesh.exchange import threemf as x3mf
 from bonescaffold.mesh.io import write_3mf, write_stl
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TIBIA_STL = DATA / "tibia_VHF_left_muscle-growth.stl"
-NS = mio._NS_CORE
+NS = x3mf._NS_CORE
 
 # numpy or expat warnings printed on the way to the error would be more stderr lines
 pytestmark = pytest.mark.filterwarnings("error")
@@ -147,7 +148,7 @@ def _tiny_garbage_stl(tmp: Path) -> Path:
 
 def _ascii_stl(tmp: Path) -> str:
     tri = TIBIA_STL.read_bytes()[84 : 84 + 50 * 20]
-    rec = np.frombuffer(tri, dtype=mio._STL_RECORD)
+    rec = np.frombuffer(tri, dtype=xstl._STL_RECORD)
     lines = ["solid tibia"]
     for c in rec["corners"].astype(np.float64):
         lines += ["facet normal 0 0 0", "outer loop"]
@@ -336,7 +337,7 @@ def _xxe_rels_3mf(tmp: Path) -> Path:
     rels = (
         '<?xml version="1.0"?><!DOCTYPE r [<!ENTITY t SYSTEM "file:///etc/hostname">]>'
         '<Relationships xmlns="http://schemas.openxmlformats.org/package/2006/relationships">'
-        f'<Relationship Target="/3D/3dmodel.model" Id="r0" Type="{mio._REL_MODEL}"/>'
+        f'<Relationship Target="/3D/3dmodel.model" Id="r0" Type="{x3mf._REL_MODEL}"/>'
         "<Relationship Target='&t;' Id='r1' Type='x'/></Relationships>"
     )
     return write_zip(tmp / "xxe_rels.3mf", {"_rels/.rels": rels, "3D/3dmodel.model": model_xml()})
@@ -434,7 +435,7 @@ def test_3mf_bombs_allocate_little(tmp_path, capsys, make):
 def test_zip_bomb_is_refused_by_its_declared_size_before_inflating(tmp_path, capsys, monkeypatch):
     """A genuine bomb (32 MiB of model that deflates to ~32 KiB), with the limit lowered to
     1 MiB so the test stays small: refused from the declared size, nothing inflated."""
-    monkeypatch.setattr(mio, "_3MF_MAX_MODEL_BYTES", 1 << 20)
+    monkeypatch.setattr(x3mf, "_3MF_MAX_MODEL_BYTES", 1 << 20)
     xml = model_xml().encode()
     p = write_zip(
         tmp_path / "bomb.3mf", {"3D/3dmodel.model": xml[:-8] + b" " * (32 << 20) + xml[-8:]}
@@ -464,7 +465,7 @@ def test_zip_bomb_is_refused_by_its_declared_size_before_inflating(tmp_path, cap
 
 def test_capped_reader_stops_an_entry_that_inflates_past_its_declaration(tmp_path):
     """The stream cap holds even when the archive's declared size is not trusted."""
-    reader = mio._CappedReader(
+    reader = x3mf._CappedReader(
         io.BytesIO(b"x" * 5000), 4096, "'3D/3dmodel.model'", tmp_path / "b.3mf"
     )
     got = b""
@@ -472,7 +473,7 @@ def test_capped_reader_stops_an_entry_that_inflates_past_its_declaration(tmp_pat
         while chunk := reader.read(1000):
             got += chunk
     assert len(got) <= 4096
-    ok = mio._CappedReader(io.BytesIO(b"x" * 4096), 4096, "m", tmp_path / "b.3mf")
+    ok = x3mf._CappedReader(io.BytesIO(b"x" * 4096), 4096, "m", tmp_path / "b.3mf")
     assert ok.read() == b"x" * 4096
 
 
@@ -495,7 +496,8 @@ def test_good_files_still_read(tmp_path, capsys):
     rels = (
         '<?xml version="1.0" encoding="UTF-8"?>'
         '<Relationships xmlns="http://schemas.openxmlformats.org/package/2006/relationships">'
-        f'<Relationship Target="/3D/part.model" Id="rel0" Type="{mio._REL_MODEL}"/></Relationships>'
+        f'<Relationship Target="/3D/part.model" Id="rel0" Type="{x3mf._REL_MODEL}"/>'
+        "</Relationships>"
     )
     write_zip(tmp_path / "rels.3mf", {"_rels/.rels": rels, "3D/part.model": model_xml()})
     comps = "".join(

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from bonescaffold.errors import BonescaffoldError, InputError, ParameterError
-from bonescaffold.mesh import io as mio
 from bonescaffold.mesh.core import Mesh
+from bonescaffold.mesh.exchange import stl as xstl
+from bonescaffold.mesh.exchange import threemf as x3mf
 from bonescaffold.mesh.io import SUPPORTED_READ, read_mesh, write_3mf, write_mesh, write_stl
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -91,7 +92,7 @@ def model_3mf(body: str, unit: str = "millimeter") -> bytes:
     """A 3MF model XML with ``body`` inside <model>."""
     return (
         '<?xml version="1.0" encoding="UTF-8"?>\n'
-        f'<model unit="{unit}" xmlns="{mio._NS_CORE}">{body}</model>'
+        f'<model unit="{unit}" xmlns="{x3mf._NS_CORE}">{body}</model>'
     ).encode()
 
 
@@ -226,7 +227,7 @@ def test_stl_binary_layout_and_normals(tmp_path):
     assert len(data) == 84 + 2 * 50
     assert data[:80] == b"bonescaffold binary STL, units: mm".ljust(80, b" ")
     assert struct.unpack("<I", data[80:84]) == (2,)
-    rec = np.frombuffer(data, mio._STL_RECORD, offset=84)
+    rec = np.frombuffer(data, xstl._STL_RECORD, offset=84)
     np.testing.assert_array_equal(rec["normal"], [[0, 0, 1], [0, 0, 0]])
     np.testing.assert_array_equal(rec["attr"], [0, 0])
     np.testing.assert_array_equal(rec["corners"][1], v[[0, 1, 3]])
@@ -352,7 +353,7 @@ def test_3mf_package_layout(tmp_path):
         assert all(i.compress_type == zipfile.ZIP_DEFLATED for i in infos)
         model = zf.read("3D/3dmodel.model").decode()
     assert 'unit="millimeter"' in model
-    assert f'xmlns="{mio._NS_CORE}"' in model
+    assert f'xmlns="{x3mf._NS_CORE}"' in model
     assert '<vertex x="10.1" y="0.3333333333333333" z="-0.2857142857142857"/>' in model
 
 
@@ -380,8 +381,8 @@ def test_3mf_components_transforms_and_units(tmp_path):
 
 def test_3mf_model_named_by_relationships(tmp_path):
     rels = (
-        f'<Relationships xmlns="{mio._NS_RELS}"><Relationship Target="/3D/Bone.model" '
-        f'Id="r" Type="{mio._REL_MODEL}"/></Relationships>'
+        f'<Relationships xmlns="{x3mf._NS_RELS}"><Relationship Target="/3D/Bone.model" '
+        f'Id="r" Type="{x3mf._REL_MODEL}"/></Relationships>'
     ).encode()
     body = "<resources>" + cube_object(5) + '</resources><build><item objectid="5"/></build>'
     p = write_zip(tmp_path / "rel.3mf", {"_rels/.rels": rels, "3D/Bone.model": model_3mf(body)})
@@ -424,7 +425,7 @@ def test_failed_stl_write_leaves_nothing(tmp_path, monkeypatch):
         calls.append(len(faces))
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(mio, "_stl_records", explode)
+    monkeypatch.setattr(xstl, "_stl_records", explode)
     with pytest.raises(RuntimeError, match="disk on fire"):
         write_stl(octahedron(), tmp_path / "o.stl")
     assert calls == [8]  # it failed after the header was written
@@ -434,7 +435,7 @@ def test_failed_stl_write_leaves_nothing(tmp_path, monkeypatch):
 def test_failed_3mf_write_keeps_the_old_file(tmp_path, monkeypatch):
     out = tmp_path / "o.3mf"
     out.write_bytes(b"previous")
-    real = mio._model_blocks
+    real = x3mf._model_blocks
 
     def explode(mesh):
         gen = real(mesh)
@@ -442,7 +443,7 @@ def test_failed_3mf_write_keeps_the_old_file(tmp_path, monkeypatch):
         yield next(gen)
         raise RuntimeError("formatting failed")
 
-    monkeypatch.setattr(mio, "_model_blocks", explode)
+    monkeypatch.setattr(x3mf, "_model_blocks", explode)
     with pytest.raises(RuntimeError, match="formatting failed"):
         write_3mf(octahedron(), out)
     assert [p.name for p in tmp_path.iterdir()] == ["o.3mf"]

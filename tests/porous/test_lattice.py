@@ -9,6 +9,7 @@ from conftest import blob_solid, flange_region
 from scipy import ndimage
 from skimage.morphology import skeletonize
 
+from bonescaffold.design.frame import Frame
 from bonescaffold.errors import ParameterError
 from bonescaffold.kernel.levelset import LevelSet, resize
 from bonescaffold.kernel.volume_to_mesh import levelset_to_mesh
@@ -184,7 +185,7 @@ def test_parameters_are_validated(blob_04):
         strut_lattice(blob_04, "cubic", 6.0, 1.2)
     with pytest.raises(ParameterError, match="cell_size"):
         strut_lattice(blob_04, "bcc", 0.0, 1.2)
-    with pytest.raises(ParameterError, match="fewer than 4 voxels.*at most 0.3 mm"):
+    with pytest.raises(ParameterError, match="below 4 voxels.*at most 0.3 mm"):
         strut_lattice(blob_04, "bcc", 1.2, 0.5)
     with pytest.raises(ParameterError, match="positive"):
         strut_lattice(blob_04, "bcc", 6.0, -1.0)
@@ -215,7 +216,8 @@ def test_every_cell_fills_the_blob_as_one_printable_shell(blob_05, cell):
 
 
 def test_deterministic_with_a_rotated_frame(blob_04):
-    frame = LatticeFrame.aligned(axis=np.array([0.3, -0.2, 1.0]), origin=np.array([1.0, 2.0, 3.0]))
+    origin = np.array([1.0, 2.0, 3.0])
+    frame = LatticeFrame(origin, Frame.from_axis(origin, np.array([0.3, -0.2, 1.0])).matrix)
     a = strut_lattice(blob_04, "kelvin", 7.0, 1.2, frame)
     b = strut_lattice(blob_04, "kelvin", 7.0, 1.2, frame)
     assert np.array_equal(a.values, b.values) and np.array_equal(a.offset, blob_04.offset)

@@ -24,7 +24,7 @@ import pytest
 
 from bonescaffold.atomic import STAGING_PREFIX, atomic_open, remove_stale
 from bonescaffold.cli import main
-from bonescaffold.workflow.graph import _TRAILER, CACHE_MAGIC
+from bonescaffold.workflow.graph import CACHE_MAGIC, CACHE_TRAILER
 
 CLI = [sys.executable, "-m", "bonescaffold.cli"]
 TIMEOUT_S = 600  # the first run in a fresh environment also compiles the Numba kernels
@@ -201,7 +201,7 @@ def test_torn_cache_entries_are_recomputed_and_stale_temporaries_removed(
     entry("solids").write_bytes(bytes(data))
     junk = b"not a pickle"  # well framed, checksum right, but no longer unpickles
     entry("insertion").write_bytes(
-        CACHE_MAGIC + junk + _TRAILER.pack(len(junk), hashlib.sha256(junk).digest())
+        CACHE_MAGIC + junk + CACHE_TRAILER.pack(len(junk), hashlib.sha256(junk).digest())
     )
     (cache / ".bone_out_mesh-0123.pkl.abcd1234.tmp").write_bytes(b"\x80\x05 torn")
     (out / f"{STAGING_PREFIX}abcd1234").mkdir()

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from bonescaffold.cli import main
+from bonescaffold.cli import add_study_parser, main
 from bonescaffold.errors import BonescaffoldError, InputError, ParameterError
 from bonescaffold.workflow import study as st
 from bonescaffold.workflow.demo import phantom_recipe
@@ -87,7 +87,12 @@ def study_run(inputs, cluster, tmp_path_factory):
     client, threads = cluster
     out = tmp_path_factory.mktemp("study-out")
     study = st.load_study(inputs / "study.toml")
-    res = st.run_study(study, out, client=client, threads=threads, quiet=True)
+    res = st.run_study(
+        study,
+        out,
+        client=client,
+        threads=threads,
+    )
     return study, out, res
 
 
@@ -222,7 +227,7 @@ def test_a_bad_voxel_override_refuses_the_study_not_each_design(tmp_path):
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bonescaffold")
     p.add_argument("-q", "--quiet", action="store_true")
-    st.add_study_parser(p.add_subparsers(dest="command", required=True))
+    add_study_parser(p.add_subparsers(dest="command", required=True))
     return p
 
 
@@ -310,7 +315,10 @@ def test_a_refused_design_is_a_row_with_the_reason_run_gives(study_run, inputs, 
 def test_a_second_run_reuses_every_design(study_run):
     study, out, res = study_run
     before = {p: p.stat().st_mtime_ns for p in out.rglob(st.DONE_NAME)}
-    again = st.run_study(study, out, quiet=True)  # nothing to run: no cluster is started
+    again = st.run_study(
+        study,
+        out,
+    )  # nothing to run: no cluster is started
     assert again.computed == [] and len(again.reused) == 6  # refusals are reused too
     assert [_deterministic(r) for r in again.rows] == [_deterministic(r) for r in res.rows]
     assert {p: p.stat().st_mtime_ns for p in out.rglob(st.DONE_NAME)} == before
@@ -318,7 +326,7 @@ def test_a_second_run_reuses_every_design(study_run):
 
 _DRIVER = """
 import argparse, sys
-from bonescaffold.workflow.study import add_study_parser
+from bonescaffold.cli import add_study_parser
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(prog="bonescaffold")
@@ -355,7 +363,12 @@ def test_an_interrupted_study_continues_with_what_is_missing(study_run, inputs, 
     done = {p.parent.relative_to(out).as_posix(): p.stat().st_mtime_ns
             for p in out.glob(f"*/*/{st.DONE_NAME}")}  # fmt: skip
     assert 1 <= len(done) < 3 and not (out / "results.csv").exists()
-    res = st.run_study(st.load_study(study_file), out, client=client, threads=threads, quiet=True)
+    res = st.run_study(
+        st.load_study(study_file),
+        out,
+        client=client,
+        threads=threads,
+    )
     assert sorted(res.reused) == sorted(done)
     assert sorted(res.computed) == sorted({r["folder"] for r in res.rows} - set(done))
     assert {p.parent.relative_to(out).as_posix(): p.stat().st_mtime_ns
@@ -383,7 +396,7 @@ def test_a_worker_killed_mid_task_loses_nothing(study_run, cluster, tmp_path):
     client.run(lambda: os.environ.__setitem__(st.CRASH_ENV, str(markers)))
     try:
         res = st.run_designs([design], tmp_path / "out", client=client, threads=threads,
-                             quiet=True)  # fmt: skip
+                             )  # fmt: skip
     finally:
         client.run(lambda: os.environ.pop(st.CRASH_ENV, None))
     crashed = markers / f"{design.digest}.crashed"
@@ -417,13 +430,23 @@ def test_an_unexpected_error_is_a_row_and_is_tried_again_next_time(inputs, clust
     mesh.unlink()  # the input goes away after the study was expanded
     out = tmp_path / "out"
     # through the scheduler's address, as `bonescaffold study --scheduler ADDRESS` connects
-    res = st.run_designs(designs, out, scheduler=client.scheduler.address, retries=1, quiet=True)
+    res = st.run_designs(
+        designs,
+        out,
+        scheduler=client.scheduler.address,
+        retries=1,
+    )
     (row,) = res.rows
     assert row["outcome"] == "error" and row["reason"].startswith("FileNotFoundError")
     assert "gone.stl" in row["reason"]
     assert not (out / designs[0].folder / st.DONE_NAME).exists()  # not recorded
     mesh.write_bytes((inputs / "scan.stl").read_bytes())  # back: the next run tries again
-    res = st.run_designs(designs, out, client=client, threads=threads, quiet=True)
+    res = st.run_designs(
+        designs,
+        out,
+        client=client,
+        threads=threads,
+    )
     assert res.computed == [designs[0].folder] and res.rows[0]["outcome"] == "ok"
 
 
@@ -440,7 +463,7 @@ def test_a_design_whose_workers_keep_dying_is_an_error_row(study_run, tmp_path):
         with st.connect(workers=1) as (client, threads):
             client.run(lambda: os.environ.__setitem__(st.CRASH_ENV, str(markers)))
             res = st.run_designs([design], tmp_path / "out", client=client, threads=threads,
-                                 quiet=True)  # fmt: skip
+                                 )  # fmt: skip
     (row,) = res.rows
     assert (markers / f"{design.digest}.crashed").is_file()
     assert row["outcome"] == "error" and "died once" in row["reason"]

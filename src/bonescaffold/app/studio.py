@@ -81,6 +81,10 @@ class Studio:
     source : the recipe's file and text when it was opened from one (saving an unchanged
         recipe writes that text back byte for byte).
     cache_dir : the workflow's disk cache (None: memory only).
+    draft_voxel : the lattice spacing (mm) of the drafts shown while a control is dragged
+        (used when it is coarser than the recipe's voxel).
+    bone : the bone surface (world mm) and the labels of its label volume ([] for a mesh or
+        the phantom), when already at hand; None: read or built from ``recipe.input``.
     """
 
     def __init__(

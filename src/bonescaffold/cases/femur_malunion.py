@@ -8,9 +8,9 @@ bonescaffold (ShapeWorks test data, see ``cases/data/README.md``):
 
 1. **The real bone.** The packaged mesh (30,000 triangles; head, neck, trochanters and ~35 mm
    of shaft below the lesser trochanter) is rasterised to a signed distance field with a band
-   of :data:`SOURCE_BAND_MM` (:func:`source_band`). Its shaft axis is the least-squares line
-   through the area centroids of the mesh's sections over the 30 mm above its cut end
-   (:func:`shaft_frame`).
+   of :data:`SOURCE_BAND_MM` (:func:`source_band`; :func:`source_levelset`). Its shaft axis is
+   the least-squares line through the area centroids of the mesh's sections over the 30 mm
+   above its cut end (:func:`shaft_frame`).
 2. **The shaft continued.** Below ``extension_from`` mm above the cut end the shaft is
    continued for ``extension`` mm as the prism of that section (the field is resampled at the
    point's projection onto the section, capped at the far end), so that the distal fragment is
@@ -37,8 +37,9 @@ are negative inside, mm. Every field here is a 1-Lipschitz bound of the distance
 within the narrow band up to the resampling), so it is sampled near its surface only.
 
 Measured (seed 0, the default layout): the mesh (voxel 0.5 mm) has 416,942 triangles; the
-defects remove 18.0 and 24.1 cm³ of the healed bone; :func:`femur_recipe` at 0.2 mm gives
-bodies of 15.0 (A) and 19.1 cm³ (B), printable, one shell each, inserted without overlap.
+defects remove 18.0 and 24.1 cm³ of the healed bone; its design
+(:func:`bonescaffold.workflow.demo.femur_recipe`) at 0.2 mm gives bodies of 15.0 (A) and
+19.1 cm³ (B), printable, one shell each, inserted without overlap.
 """
 
 from __future__ import annotations
@@ -121,8 +122,23 @@ def load_femur() -> Mesh:
 
 
 @functools.lru_cache(maxsize=4)
-def _source(voxel: float) -> LevelSet:
-    """The packaged femur's level set at ``voxel`` with the wide source band."""
+def source_levelset(voxel: float) -> LevelSet:
+    """The packaged femur rasterised: the source bone every case's field is built on.
+
+    Parameters
+    ----------
+    voxel : float
+        Lattice spacing (mm) of the level set.
+
+    Returns
+    -------
+    LevelSet
+        Signed distance (mm, negative inside) to the surface of :func:`load_femur`'s mesh, in
+        its world coordinates, with a narrow band of ``source_band(voxel)`` mm: the ``src``
+        of the :class:`MalunionGeometry` methods. The results for the four voxels used last
+        are cached and shared (do not modify them); ``source_levelset.cache_clear()`` drops
+        them.
+    """
     from ..kernel.mesh_to_volume import mesh_to_levelset
 
     return mesh_to_levelset(load_femur(), voxel, source_band(voxel))
@@ -492,7 +508,7 @@ class MalunionCase:
         """The case's signed distance bound at world points (mm, negative inside), with the
         real bone rasterised at ``voxel``."""
         x, y, z = (np.asarray(v, dtype=np.float64) for v in (x, y, z))
-        return self.geometry.field(_source(validate_voxel(voxel)), x, y, z)
+        return self.geometry.field(source_levelset(validate_voxel(voxel)), x, y, z)
 
     def levelset(self, voxel: float, band: float | None = None) -> LevelSet:
         """The case's bone sampled on the world lattice of spacing ``voxel`` (mm).
@@ -508,7 +524,7 @@ class MalunionCase:
                 f"key band: give 0 < band <= {limit:g} mm at voxel {voxel:g} mm (the real "
                 f"bone's band), got {band:g}"
             )
-        src = _source(voxel)
+        src = source_levelset(voxel)
         lo, hi = self.geometry.bounds()
         offset, shape = index_box(lo, hi, voxel, pad_mm=band + voxel)
         return sample_sparse(
@@ -528,7 +544,7 @@ class MalunionCase:
         """Bone volume (mm³) each defect carves out of the healed bone, counted on the lattice
         of spacing ``voxel`` (samples inside the healed bone and inside the defect)."""
         voxel = validate_voxel(voxel)
-        src = _source(voxel)
+        src = source_levelset(voxel)
         g = self.geometry
         out = {}
         for name in ("a", "b"):
@@ -583,7 +599,7 @@ def femur_malunion(seed: int = 0, layout: MalunionLayout | None = None) -> Malun
     )
     # flange lines: along the shaft on each defect's side, from 6 mm inside the defect's end
     # onto the bone beyond it (body A distally, body B proximally), 1 mm over the healed bone
-    src = _source(DEFAULT_MESH_VOXEL)
+    src = source_levelset(DEFAULT_MESH_VOXEL)
 
     def uncut(x, y, z):
         return g.bone_uncut(src, x, y, z)
@@ -607,87 +623,3 @@ def femur_malunion(seed: int = 0, layout: MalunionLayout | None = None) -> Malun
         flange_lines=lines,
         geometry=g,
     )
-
-
-# ------------------------------------------------------------------------------------------
-# the design
-# ------------------------------------------------------------------------------------------
-def femur_recipe(
-    mesh_path: str | Path,
-    seed: int = 0,
-    *,
-    voxel: float = 0.3,
-    porous: dict | None = None,
-    case: MalunionCase | None = None,
-):
-    """The two-body design of the case as a :class:`~bonescaffold.workflow.recipe.Recipe`:
-    its ROI, one approach per defect (body A lateral, body B anterior, both normal to the
-    shaft), the default split plane, a flange per body (8 mm wide, 1.5 mm thick, two screw
-    holes), :data:`N_LAYERS` cavity planes, clearance −0.1 mm (paper section 2.4), and the
-    architectures ``porous`` (``{"a": {...}, "b": {...}}`` as ``[porous.a]``/``[porous.b]``
-    tables; default none: solid bodies).
-
-    ``mesh_path`` is the case's bone mesh as written (:meth:`MalunionCase.mesh`, the same
-    ``seed``); ``case`` the case already built, to save building it again.
-
-    Raises
-    ------
-    ParameterError
-        A value the recipe refuses (``voxel``, a ``porous`` key), naming the key.
-    """
-    from pydantic import ValidationError
-
-    from ..errors import InputError
-    from ..workflow.recipe import Recipe
-
-    if not Path(mesh_path).is_file():
-        raise InputError("the case's bone mesh is not there: write case.mesh() first", mesh_path)
-    c = femur_malunion(seed) if case is None else case
-    flanges = [
-        {"line": c.flange_lines[i].tolist(), "width": 8.0, "thickness": 1.5, "screw_holes": 2,
-         "body": body}
-        for i, body in enumerate(("a", "b"))
-    ]  # fmt: skip
-    data = {
-        "input": {"mesh": str(mesh_path)},
-        "voxel": voxel,
-        "roi": {"p0": c.roi_p0.tolist(), "p1": c.roi_p1.tolist(), "radius": c.roi_radius},
-        "cavity": {"n_layers": N_LAYERS, "convexity": 0.0},
-        "approach": [{"angle_deg": a, "elevation_deg": e} for a, e in c.approaches],
-        "flange": flanges,
-        "clearance_mm": -0.1,
-        "porous": porous or {},
-    }
-    try:
-        return Recipe.model_validate(data)
-    except ValidationError as exc:
-        e = exc.errors()[0]
-        key = ".".join(str(p) for p in e["loc"]) or "(recipe)"
-        msg = e["msg"].removeprefix("Value error, ")
-        raise ParameterError(f"key {key}: {msg}") from exc
-
-
-def case_mesh_path(out: str | Path, seed: int = 0) -> Path:
-    """Where :func:`run_femur_demo` writes the case's bone mesh in its output folder."""
-    return Path(out) / f"femur_malunion_seed{int(seed)}.stl"
-
-
-def run_femur_demo(
-    out: str | Path, voxel: float | None = None, quiet: bool = False, seed: int = 0
-) -> int:
-    """``bonescaffold demo --case femur``: write the case's bone mesh into ``out`` and run its
-    two-body recipe there (the demo's architectures: a Voronoi body A and a gyroid body B, at
-    the demo's voxel unless ``voxel`` is given). The mesh is byte-identical on every run, so
-    the stage cache in ``out/.cache`` (keyed by the input's SHA-256) stays valid."""
-    from ..mesh.io import write_mesh
-    from ..workflow.demo import DEMO_POROUS, DEMO_VOXEL_MM
-    from ..workflow.recipe import check_resources
-    from ..workflow.run import run_recipe
-
-    case = femur_malunion(seed)
-    path = case_mesh_path(out, seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_mesh(case.mesh(), path)
-    recipe = femur_recipe(path, seed, voxel=voxel or DEMO_VOXEL_MM, porous=DEMO_POROUS, case=case)
-    check_resources(recipe)
-    return run_recipe(recipe, Path(out), quiet=quiet)

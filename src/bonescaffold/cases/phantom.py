@@ -33,11 +33,10 @@ edge and the island's shape):
   behind it, so the part of a naive scaffold under it cannot be slid in along −x (Fig. 1D);
 * loose island: a 4–5 mm bone fragment near (6, -3.5, 76), 3.6 mm or more from any other bone.
 
-Measured on the 2-core machine (shared with other jobs, load ~6): the default mesh (voxel
-0.42 mm, :data:`DEFAULT_MESH_VOXEL`; a 116×120×417 lattice) has 374,656 triangles for seed 0
-(372.5 k–374.7 k for seeds 0–3; the paper's input mesh had 375,012) and builds in 2.4–2.8 s
-(:meth:`PhantomCase.mesh`, of which ~2.3 s is sampling the field); closed, 2 shells (bone and
-island).
+The default mesh (voxel 0.42 mm, :data:`DEFAULT_MESH_VOXEL`; a 116×120×417 lattice) has
+374,656 triangles for seed 0 (372.5 k–374.7 k for seeds 0–3; the paper's input mesh had
+375,012); most of :meth:`PhantomCase.mesh`'s time is sampling the field. It is closed, with 2
+shells (bone and island).
 """
 
 from __future__ import annotations

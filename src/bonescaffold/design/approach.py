@@ -123,7 +123,23 @@ def _row_bounds(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def _covers(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> bool:
+def covers_box(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> bool:
+    """Whether the grid of ``ls`` holds every sample of the index box (offset, shape).
+
+    Parameters
+    ----------
+    ls : LevelSet
+        The level set whose grid is tested.
+    offset : (3,) int array
+        The box's first sample, in lattice indices (as ``ls.offset``).
+    shape : tuple of 3 int
+        The box's sample counts.
+
+    Returns
+    -------
+    bool
+        True when the box lies within ``ls``'s index box (a view of ``ls.values`` can hold it).
+    """
     lo = np.asarray(offset) - ls.offset
     return bool(np.all(lo >= 0) and np.all(lo + np.asarray(shape) <= np.asarray(ls.shape)))
 
@@ -131,7 +147,7 @@ def _covers(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> bo
 def on_box(ls: LevelSet, offset: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     """``ls``'s values on the index box (offset, shape): a view when ``ls`` covers it, else a
     resampled copy (background outside ``ls``)."""
-    if _covers(ls, offset, shape):
+    if covers_box(ls, offset, shape):
         lo = np.asarray(offset) - ls.offset
         hi = lo + np.asarray(shape)
         return ls.values[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
@@ -189,7 +205,7 @@ class Shadow:
 
     def on(self, offset: np.ndarray, shape: tuple[int, int, int]) -> LevelSet:
         """The shadow covering the index box (offset, shape)."""
-        if _covers(self.grid, offset, shape):
+        if covers_box(self.grid, offset, shape):
             return self.grid
         return sweep(self.bone, self.direction, box=(np.asarray(offset), tuple(shape)))
 

@@ -33,7 +33,7 @@ from ..errors import ParameterError
 from ..kernel import composite, fields
 from ..kernel.levelset import LevelSet, index_box, resize
 from ..kernel.volume_to_mesh import surface_points
-from .approach import Shadow, _covers
+from .approach import Shadow, covers_box
 from .frame import check_coords, rotate
 
 #: how far (mm) a loosely placed line may lie from the surface
@@ -150,7 +150,7 @@ class Support:
     """The surface flanges lie on: bone ∪ scaffold bodies, evaluated lazily where asked.
 
     Only its sign and zero level are used (the plate's height above it is measured exactly
-    where needed, :func:`_plate_layer`), so the union is never formed on the whole bone box:
+    where needed, :func:`plate_layer`), so the union is never formed on the whole bone box:
     a flange reads the small boxes it works in.
     """
 
@@ -255,15 +255,36 @@ def project_line(support: Support, line, n_samples: int | None = None) -> np.nda
     return fine
 
 
-def _plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> np.ndarray:
+def plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> np.ndarray:
     """Field of the layer ``0 ≤ d ≤ t`` above the support (d: distance to its surface, mm).
 
-    ``max(−f, d − t)``: the lower face is the support's own zero level, the upper face uses
-    the distance to the nearest of ``sites`` (the support's zero crossings of the lattice edges
-    up to t + band around the box, which lie within about a voxel of each other, so at height
-    t the error is below h²/(2t)). Only samples inside the footprint ``tube`` (+ band) are
-    measured; elsewhere the layer is +band.
+    Parameters
+    ----------
+    sup : LevelSet
+        The support (bone ∪ bodies, negative inside, mm) on the footprint's box: the same
+        offset, shape and voxel as ``tube``.
+    sites : (n, 3) array
+        World points (mm) on the support's surface that ``d`` is measured to: its zero
+        crossings of the lattice edges (:func:`~..kernel.volume_to_mesh.surface_points`) on
+        a box reaching at least ``t`` + band beyond ``sup``'s.
+    tube : LevelSet
+        The plate's footprint (negative inside, mm) on the lattice of ``sup``.
+    t : float
+        The plate's thickness (mm).
 
+    Returns
+    -------
+    float32 array of ``sup.shape``
+        ``max(−f, d − t)`` (mm; f: ``sup``'s values), at most ``sup.band``, negative inside
+        the layer: the lower face is the support's own zero level, the upper face uses the
+        distance to the nearest of ``sites`` (which lie within about a voxel of each other,
+        so at height t the error is below h²/(2t)). Only samples inside the footprint
+        ``tube`` (+ band) are measured; elsewhere outside the support the layer is +band.
+        Within a voxel of the upper face the values are exact; farther from it (outside the
+        support) only their sign is (see Notes).
+
+    Notes
+    -----
     Only the samples within a voxel of the upper face place that face (the zero crossings of
     their lattice edges); they get the exact height. The others only need its sign, from
     bounds on d got from exact heights on a coarse lattice (every COARSE_STEP-th sample):
@@ -336,7 +357,7 @@ def _layer_start(u, tube, band, S, layer, corners):  # pragma: no cover - jitted
 
 @njit(cache=True, parallel=True)
 def _layer_bounds(u, tube, band, S, d2c, foot, sites, off, h, t, layer):  # pragma: no cover
-    """Settle every candidate whose bounds on d (see :func:`_plate_layer`) decide it: below
+    """Settle every candidate whose bounds on d (see :func:`plate_layer`) decide it: below
     the face by more than a voxel (value ``max(−u, upper − t)``) or above it by more (band,
     as set). Returns the others' indices (C order), which need the exact height."""
     nx, ny, nz = u.shape
@@ -456,7 +477,7 @@ def build_flange(
     sites = support.box(tube.offset - pad, tuple(int(x + 2 * pad) for x in tube.shape))
     sl = tuple(slice(pad, pad + n) for n in tube.shape)
     sup = LevelSet(sites.values[sl], tube.offset, tube.voxel, sites.band)
-    layer = _plate_layer(sup, surface_points(sites), tube, t)
+    layer = plate_layer(sup, surface_points(sites), tube, t)
     plate = LevelSet(np.maximum(layer, tube.values), tube.offset, tube.voxel, support.band)
     normals = _normals(support, proj)
     holes = _screw_holes(params, proj, normals)
@@ -498,11 +519,11 @@ def _shadow_on_plate(shadow: Shadow, plate: LevelSet, prev: Flange | None):
     A sweep's samples do not depend on the box it is computed on (the lines sit on the
     lattice), so a sweep around the previous plate serves any plate inside it."""
     off, shape = plate.offset, plate.shape
-    if _covers(shadow.grid, off, shape):
+    if covers_box(shadow.grid, off, shape):
         return shadow.grid, None
     r = prev.reads if prev is not None else None
     if r is not None and r.swept is not None and r.same_shadow(shadow):
-        if _covers(r.swept, off, shape):
+        if covers_box(r.swept, off, shape):
             return r.swept, r.swept
     swept = shadow.on(off - SWEEP_MARGIN, tuple(int(n) + 2 * SWEEP_MARGIN for n in shape))
     return swept, swept

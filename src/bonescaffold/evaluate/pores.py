@@ -28,7 +28,7 @@ from numba import njit
 from ..errors import ParameterError
 from ..kernel.components import face_neighbour
 from ..kernel.levelset import LevelSet
-from ..kernel.union_find import find, union
+from ..union_find import find, union
 
 
 @dataclass
@@ -261,10 +261,27 @@ def _envelope_1d(f, lo, hi, out, v, z, buf):  # pragma: no cover - jitted
 
 
 @njit(cache=True)
-def _squared_edt(mask):  # pragma: no cover - jitted
-    """Exact squared Euclidean distance (in samples²) from each True sample to the nearest False
-    one, 0 on False samples; the box's border samples must all be False. Only the lines that
-    hold True samples are transformed, each between its first and last True sample."""
+def squared_edt(mask):  # pragma: no cover - jitted
+    """Exact squared Euclidean distance transform of a 3-D mask, in lattice samples.
+
+    Parameters
+    ----------
+    mask : (nx, ny, nz) bool array
+        The samples to measure (True); every sample on the box's border must be False (not
+        checked).
+
+    Returns
+    -------
+    (nx, ny, nz) float32 array
+        For each True sample, the squared distance (samples²: multiply by voxel² for mm²) to
+        the nearest False sample, as ``scipy.ndimage.distance_transform_edt(mask) ** 2``
+        gives; 0 on False samples.
+
+    Notes
+    -----
+    Felzenszwalb–Huttenlocher, one pass per axis. Only the lines that hold True samples are
+    transformed, each between its first and last True sample.
+    """
     nx, ny, nz = mask.shape
     g = np.zeros(mask.shape, dtype=np.float32)
     # pass 1, along k: distance to the nearest False sample in the row
@@ -378,7 +395,7 @@ def pore_sizes(
     key = np.full(pores.shape, -1, dtype=np.int32)
     key[tuple(ijk.T)] = cid.reshape(-1)
     labels, n = _label6(pores, key, True)
-    counts, r2, piece_cell = _piece_stats(labels, n, key, _squared_edt(pores))
+    counts, r2, piece_cell = _piece_stats(labels, n, key, squared_edt(pores))
     order = np.argsort(piece_cell[1:], kind="stable")  # cell by cell, raster order within
     counts = counts[1:][order]
     h = solid.voxel

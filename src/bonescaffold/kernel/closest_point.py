@@ -45,7 +45,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from .decimate import _ring
+from ..mesh.adjacency import vertex_faces, vertex_ring
 
 #: voxels: every half-space of a region is moved out by this much (regions may only grow)
 _SLACK = 1e-7
@@ -122,25 +122,6 @@ def _face_frames(V, F):  # pragma: no cover - jitted
             m0, m1, m2 = _cross(e[k, 0], e[k, 1], e[k, 2], n0, n1, n2)
             M[f, k, 0], M[f, k, 1], M[f, k, 2] = _unit(m0, m1, m2)
     return N, M, flat
-
-
-@njit(cache=True)
-def _vertex_faces(F, nv):  # pragma: no cover - jitted
-    """CSR (ptr, faces) of the faces at every vertex, each list in increasing face order."""
-    ptr = np.zeros(nv + 1, np.int64)
-    for f in range(F.shape[0]):
-        for c in range(3):
-            ptr[F[f, c] + 1] += 1
-    for v in range(nv):
-        ptr[v + 1] += ptr[v]
-    pos = ptr[:-1].copy()
-    out = np.empty(ptr[nv], np.int64)
-    for f in range(F.shape[0]):
-        for c in range(3):
-            v = F[f, c]
-            out[pos[v]] = f
-            pos[v] += 1
-    return ptr, out
 
 
 @njit(cache=True)
@@ -522,7 +503,7 @@ def _vertex_region(f, c, mesh, B, out, buf):  # pragma: no cover - jitted
             for d in range(3):
                 nbar[d] += N[vfaces[i], d]
     # (ilo as scratch for the neighbours' ids: it is set only after the cone's box)
-    n_ids = _ring(v, vfaces[vptr[v] : vptr[v + 1]], vptr[v + 1] - vptr[v], F, ilo)
+    n_ids = vertex_ring(v, vfaces[vptr[v] : vptr[v + 1]], vptr[v + 1] - vptr[v], F, ilo)
     nn = 0
     for r in range(n_ids):
         w = ilo[r]
@@ -628,7 +609,7 @@ def band_distance(
         d2 = np.empty(int(np.prod(shape)), dtype=np.float32)  # set by the slabs
         box_lo = np.asarray(offset, dtype=np.int64).reshape(3)
         N, M, flat = _face_frames(V, F)
-        vptr, vfaces = _vertex_faces(F, len(V))
+        vptr, vfaces = vertex_faces(F, len(V))
         n_slabs = max(1, min(shape[0], _SLABS_PER_THREAD * numba.get_num_threads()))
         shp = np.asarray(shape, np.int64)
         bounds, sptr, sfaces = _face_slabs(V, F, box_lo, shp, B, n_slabs)

@@ -59,6 +59,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numba as nb
 import numpy as np
 
+from ..mesh.adjacency import vertex_faces, vertex_ring
+from ..mesh.intersection import self_intersecting_pairs
 from .levelset import LevelSet
 from .sampling import trilinear
 
@@ -98,10 +100,9 @@ LIGHT_ROUNDS = 3
 
 def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """(number of intersecting face pairs, (n_faces,) mask of the faces involved), exactly:
-    the printability checker's test (:func:`bonescaffold.mesh.check.self_intersecting_pairs`),
-    so that what the decimator lets through is what the checker accepts."""
-    from ..mesh.check import self_intersecting_pairs
-
+    the printability checker's test
+    (:func:`bonescaffold.mesh.intersection.self_intersecting_pairs`), so that what the
+    decimator lets through is what the checker accepts."""
     bad = np.zeros(len(faces), dtype=np.bool_)
     if len(faces) < 2:
         return 0, bad
@@ -238,28 +239,6 @@ def _alive_faces(x, pool, vstart, vcount, falive, F, out):
                 return -1
             out[n] = f
             n += 1
-    return n
-
-
-@nb.njit(cache=True, error_model="numpy", inline="always")
-def _ring(x, faces, nfaces, F, out):
-    """Distinct vertices other than x of the given faces, in first-seen order (at most as
-    many as ``out`` holds)."""
-    n = 0
-    for t in range(nfaces):
-        f = faces[t]
-        for c in range(3):
-            w = F[f, c]
-            if w == x:
-                continue
-            seen = False
-            for s in range(n):
-                if out[s] == w:
-                    seen = True
-                    break
-            if not seen and n < out.shape[0]:
-                out[n] = w
-                n += 1
     return n
 
 
@@ -827,14 +806,14 @@ def _run_levels(order, levels, mesh, adj, pool_end, pool_cap, flags, guard, max_
                 best = np.inf
                 done = False
                 if nfu >= 0:
-                    nru = _ring(u, fu, nfu, F, ru)
+                    nru = vertex_ring(u, fu, nfu, F, ru)
                     nc, best = _partners(u, ru, nru, thr, pos, Q, locked, cw, cc, q)
                     for k in range(nc):
                         v = cw[k]
                         nfv = _alive_faces(v, pool, vstart, vcount, falive, F, fv)
                         if nfv < 0:
                             continue
-                        nrv = _ring(v, fv, nfv, F, rv)
+                        nrv = vertex_ring(v, fv, nfv, F, rv)
                         if not _topology_ok(
                             u, v, fu, nfu, ru, nru, rv, nrv, F, pool, vstart, vcount, falive,
                             max_deg, scratch,
@@ -928,24 +907,6 @@ def _compact_pool(pool, vstart, vcount, valive, falive, F, need):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _vertex_faces(nv, F):
-    """CSR vertex -> faces (face ids ascending): (pool, start, count)."""
-    counts = np.zeros(nv + 1, dtype=np.int64)
-    for f in range(F.shape[0]):
-        for c in range(3):
-            counts[F[f, c] + 1] += 1
-    start = np.cumsum(counts)
-    fill = start[:-1].copy()
-    pool = np.empty(start[-1], dtype=np.int64)
-    for f in range(F.shape[0]):
-        for c in range(3):
-            x = F[f, c]
-            pool[fill[x]] = f
-            fill[x] += 1
-    return pool, start[:-1].copy(), counts[1:].copy()
-
-
-@nb.njit(cache=True, error_model="numpy")
 def _roots(parent):
     """Final vertex of every input vertex (follow the collapse chain, with path compression)."""
     root = parent.copy()
@@ -1020,7 +981,8 @@ def _decimate_once(
         np.arange(nv, dtype=np.int64),  # collapsed into
         _face_errors(verts, F, ls, iso),  # distance of each face (centroid) to the surface
     )
-    pool0, vstart, vcount = _vertex_faces(nv, F)
+    ptr, pool0 = vertex_faces(F, nv)
+    vstart, vcount = ptr[:-1].copy(), np.diff(ptr)
     dirty = np.ones(nv, dtype=np.bool_)
     mincost = np.zeros(nv)
     cleanthr = np.zeros(nv)

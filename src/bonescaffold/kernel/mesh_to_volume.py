@@ -44,6 +44,7 @@ from numba import njit, prange
 
 from ..errors import InputError, ParameterError, ResourceError
 from ..mesh.core import Mesh
+from ..mesh.weld import weld_vertices
 from .closest_point import band_distance
 from .levelset import DEFAULT_BAND_VOXELS, LevelSet, check_grid_memory, index_box
 from .levelset import validate_voxel as _validate_voxel
@@ -99,17 +100,14 @@ def _check_memory(shape: tuple[int, int, int], path) -> None:
 # mesh clean-up for the sign (numpy; vectorised)
 # ---------------------------------------------------------------------------------------------
 def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices with bit-identical coordinates (-0.0 == 0.0); drop collapsed faces."""
-    v = vertices + 0.0  # turns -0.0 into +0.0 so that both weld
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
-    sv = v[order]
-    new = np.ones(len(v), dtype=bool)
-    new[1:] = np.any(sv[1:] != sv[:-1], axis=1)
-    remap = np.empty(len(v), dtype=np.int64)
-    remap[order] = np.cumsum(new) - 1
-    f = remap[faces]
+    """Merge vertices with bit-identical coordinates (-0.0 == 0.0); drop collapsed faces.
+
+    The welded vertices are sorted by (x, y, z), so that the repairs for the sign do not depend
+    on the order of the input's vertices.
+    """
+    v, f = weld_vertices(vertices, faces, sort=True)
     keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
-    return np.ascontiguousarray(sv[new]), np.ascontiguousarray(f[keep])
+    return np.ascontiguousarray(v), np.ascontiguousarray(f[keep])
 
 
 def _merge_duplicate_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -27,8 +27,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
+from ..union_find import find, union
 from .levelset import LevelSet
-from .union_find import find, union
 
 
 class ShellFix(NamedTuple):

@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import ParameterError
 from ..kernel.levelset import LevelSet, resize
+from .builders import builder_for, registered
 from .cells import PoreCells
 from .common import (
     LatticeFrame,
@@ -32,6 +33,7 @@ from .common import (
     porosity,
     solve_for_porosity,
 )
+from .lattice import UNIT_CELLS
 from .slivers import remove_slivers
 from .targets import (
     DEFAULT_MIN_FEATURE_MM,
@@ -41,17 +43,18 @@ from .targets import (
     block_model,
     mean_pore_diameter,
     n_random_for_density,
-    pore_cells,
     seed_box_volume_mm3,
     seeds_per_mm3,
     solve,
     thinnest_feature_mm,
     voronoi_model,
 )
+from .tpms import TPMS_KINDS
 
-TPMS = ("gyroid", "schwarz-p", "schwarz-d", "neovius", "iwp", "fischer-koch-s", "lidinoid")
-LATTICES = ("simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin")
+TPMS = TPMS_KINDS
+LATTICES = UNIT_CELLS
 ARCHITECTURES = ("voronoi", *LATTICES, *TPMS)
+assert set(registered()) == set(ARCHITECTURES), "every architecture has its builder"
 Architecture = Literal[
     "voronoi", "simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin",
     "gyroid", "schwarz-p", "schwarz-d", "neovius", "iwp", "fischer-koch-s", "lidinoid",
@@ -249,97 +252,18 @@ def _builder(
     frame: LatticeFrame | None,
     bone: LevelSet | None = None,
 ):
-    """(size → confined pattern, the pore cells) for the cell size / seed count in ``params``;
-    an open boundary is the pattern cut at the surface, its unprintable slivers removed."""
-    if params.cell_grading is not None:
-        raw, cells = _graded_cells_builder(params, solid, frame, bone)
-    else:
-        raw, cells = _uniform_builder(params, solid, frame)
+    """(size → confined pattern, the pore cells) of the registered builder of the architecture
+    (:mod:`.builders`); an open boundary is the pattern cut at the surface, its unprintable
+    slivers removed."""
+    built = builder_for(params.architecture)(params, solid, frame, bone)
     if params.closed:
-        return raw, cells
+        return built.pattern, built.cells
     return (
         lambda size: remove_slivers(
-            resize(raw(size), solid.offset, solid.shape), solid, params.min_feature
+            resize(built.pattern(size), solid.offset, solid.shape), solid, params.min_feature
         ),
-        cells,
+        built.cells,
     )
-
-
-def _uniform_builder(params: PorousParams, solid: LevelSet, frame: LatticeFrame | None):
-    a, closed = params.architecture, params.closed
-    if a in TPMS:
-        from .tpms import tpms_sheet
-
-        def raw(size):
-            return tpms_sheet(solid, a, params.cell_size, size, frame, rim=closed)
-
-        return raw, lambda: PoreCells(a, cell_size=params.cell_size, frame=frame)
-    if a in LATTICES:
-        from .lattice import strut_lattice
-
-        def raw(size):
-            return strut_lattice(solid, a, params.cell_size, size, frame, close_boundary=closed)
-
-        return raw, lambda: PoreCells(a, cell_size=params.cell_size, frame=frame)
-    from .voronoi import voronoi_seeds, voronoi_struts
-
-    def raw(size):
-        return voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size,
-                              close_boundary=closed)  # fmt: skip
-
-    def cells():
-        seeds = voronoi_seeds(solid, params.n_random, params.n_surface, params.seed)
-        return PoreCells(a, seeds=seeds)
-
-    return raw, cells
-
-
-def _graded_cells_builder(params, solid: LevelSet, frame: LatticeFrame | None, bone):
-    """The builder with the cell size / seed spacing graded (:mod:`.cell_grading`)."""
-    from . import cell_grading as cg
-
-    if bone is None:
-        raise ParameterError(
-            "cell_grading by distance to the bone needs the bone level set", key="cell_grading"
-        )
-    a, closed, g = params.architecture, params.closed, params.cell_grading
-    dist = bone_distance(bone, solid)
-    if a == "voronoi":
-        from .voronoi import voronoi_seeds, voronoi_struts
-
-        pts = cg.graded_random_points(solid, g.at_bone, g.far, g.distance, dist, params.seed)
-
-        def raw(size):
-            d = size if callable(size) else cg.scaled_diameter(size, g.at_bone, g.far,
-                                                                g.distance, dist)  # fmt: skip
-            return voronoi_struts(solid, 0, params.n_surface, params.seed, d,
-                                  close_boundary=closed, random_points=pts)  # fmt: skip
-
-        def cells():
-            seeds = voronoi_seeds(solid, len(pts), params.n_surface, params.seed, pts)
-            return PoreCells(a, seeds=seeds)
-
-        return raw, cells
-    zones = cg.zones_for(g.at_bone, g.far, g.distance)
-
-    def cells():
-        return PoreCells(a, frame=frame, levels=zones.levels, edges=zones.edges, distance=dist)
-
-    if a in TPMS:
-        from .tpms import tpms_sheet
-
-        blend = cg.cell_blend(zones, dist, solid)
-
-        def raw(size):
-            t = size if callable(size) else cg.scaled_size(size, zones, dist)
-            return tpms_sheet(solid, a, blend, t, frame, rim=closed)
-
-        return raw, cells
-
-    def raw(size):
-        return cg.graded_lattice(solid, a, zones, bone, size, frame, closed=closed)
-
-    return raw, cells
 
 
 #: a target counts as met within these (the porosity in points, the pore diameter relative)
@@ -475,13 +399,7 @@ def _pore_target(solid, params: PorousParams, flange_region, frame, finished) ->
         else:
             p = params.model_copy(update={"cell_size": length})
         ls, dropped = finished(p, size)
-        if voronoi:
-            from .voronoi import voronoi_seeds
-
-            seeds = voronoi_seeds(solid, p.n_random, p.n_surface, p.seed)
-            cells = pore_cells(a, solid, seeds=seeds)
-        else:
-            cells = pore_cells(a, solid, cell_size=length, frame=frame)
+        cells = _builder(p, solid, frame)[1]()
         poro = porosity(solid, ls, flange_region)
         d = mean_pore_diameter(solid, ls, cells, flange_region, t.definition)
         return Trial(length, size, poro, d, ls, dropped, {"params": p, "cells": cells})

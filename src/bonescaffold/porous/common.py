@@ -11,10 +11,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 
 from ..errors import ParameterError
 from ..kernel import composite
+from ..kernel.components import face_neighbour
 from ..kernel.levelset import LevelSet, resize
 
 
@@ -24,17 +26,6 @@ class LatticeFrame:
 
     origin: np.ndarray
     rotation: np.ndarray
-
-    @classmethod
-    def aligned(cls, axis: np.ndarray | None = None, origin: np.ndarray | None = None):
-        """z' along ``axis`` (the ROI axis by default in the workflow), x' ⟂ to it."""
-        from ..design.frame import Frame
-
-        o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-        if axis is None:
-            return cls(o, np.eye(3))
-        f = Frame.from_axis(o, np.asarray(axis, dtype=np.float64))
-        return cls(o, f.matrix)
 
     def to_local(self, x, y, z):
         """Broadcast world coordinates → pattern coordinates (mm)."""
@@ -84,6 +75,96 @@ def keep_largest_component(ls: LevelSet) -> tuple[LevelSet, int]:
     near = ndimage.binary_dilation(drop) & ~inside
     out.values[near] = np.maximum(out.values[near], np.float32(0.5 * ls.voxel))
     return out, n - 1
+
+
+def check_cell_size(cell_size: float, voxel: float) -> float:
+    """The cell size (mm) of a periodic pattern, refused unless a positive number of at least
+    4 voxels (fewer cannot resolve a strut or a wall and the pore between)."""
+    a = float(cell_size)
+    if not np.isfinite(a) or a <= 0:
+        raise ParameterError(f"cell_size must be a positive number of mm, got {cell_size!r}")
+    if a < 4 * voxel:
+        raise ParameterError(
+            f"cell_size {a:g} mm is below 4 voxels ({4.0 * voxel:g} mm at voxel {voxel:g} mm); "
+            f"use a voxel of at most {a / 4:.3g} mm",
+            key="cell_size",
+        )
+    return a
+
+
+def fill_closed_pores(values: np.ndarray, solid: LevelSet, floor: float) -> None:
+    """Make solid, in place, every pore of a pattern that does not open to the outside.
+
+    A pore sample is one outside the pattern (``values >= 0``) and inside the solid; a pore is
+    open when a 6-connected path of pore samples joins it to a sample outside the solid or on
+    the box border. Closed ones would print as inner shells (trapped powder or resin, and no
+    bone can grow there), so each of their samples becomes ``-max(value, floor)``. Tracing the
+    pores 6-connected is the conservative choice: a pocket joined to the outside only through
+    an edge or a corner is filled too.
+
+    Parameters
+    ----------
+    values : the pattern's samples (float32, mm, negative inside) on the solid's box.
+    solid : the solid the pattern is confined to.
+    floor : mm, the least depth a filled sample gets.
+    """
+    if values.shape != solid.shape:
+        raise ValueError("the pattern must be on the solid's box")
+    _fill_enclosed(values, solid.values, np.float32(floor))
+
+
+@njit(cache=True)
+def _fill_enclosed(values, solid, floor):  # pragma: no cover - jitted
+    """Flood the pore samples from those on the box border or next to the solid's outside;
+    make inside (-max(value, floor)) every pore sample the flood does not reach."""
+    nx, ny, nz = values.shape
+    n_pore = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if values[i, j, k] >= 0 and solid[i, j, k] < 0:
+                    n_pore += 1
+    reached = np.zeros(values.shape, dtype=np.bool_)
+    stack = np.empty(n_pore, dtype=np.int64)
+    top = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if not (values[i, j, k] >= 0 and solid[i, j, k] < 0):
+                    continue
+                seed = i == 0 or j == 0 or k == 0 or i == nx - 1 or j == ny - 1 or k == nz - 1
+                if not seed:
+                    seed = (
+                        solid[i - 1, j, k] >= 0
+                        or solid[i + 1, j, k] >= 0
+                        or solid[i, j - 1, k] >= 0
+                        or solid[i, j + 1, k] >= 0
+                        or solid[i, j, k - 1] >= 0
+                        or solid[i, j, k + 1] >= 0
+                    )
+                if seed:
+                    reached[i, j, k] = True
+                    stack[top] = (i * ny + j) * nz + k
+                    top += 1
+    while top > 0:
+        top -= 1
+        q = stack[top]
+        k = q % nz
+        j = (q // nz) % ny
+        i = q // (ny * nz)
+        for d in range(6):
+            a, b, c = face_neighbour(i, j, k, d)
+            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and not reached[a, b, c]:
+                if values[a, b, c] >= 0 and solid[a, b, c] < 0:
+                    reached[a, b, c] = True
+                    stack[top] = (a * ny + b) * nz + c
+                    top += 1
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                v = values[i, j, k]
+                if v >= 0 and solid[i, j, k] < 0 and not reached[i, j, k]:
+                    values[i, j, k] = -max(v, floor)
 
 
 def fill_enclosed_voids(ls: LevelSet) -> tuple[LevelSet, int]:

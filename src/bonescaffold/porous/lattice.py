@@ -54,11 +54,10 @@ from scipy import ndimage
 
 from ..errors import ParameterError
 from ..kernel import composite
-from ..kernel.components import face_neighbour
 from ..kernel.fields import capsules
 from ..kernel.levelset import LevelSet, check_grid_memory
-from ..kernel.sampling import trilinear
-from .common import LatticeFrame, frame_arrays
+from ..kernel.sampling import trilinear, trilinear_points
+from .common import LatticeFrame, check_cell_size, fill_closed_pores, frame_arrays
 
 #: the unit cells of :func:`strut_lattice`
 UNIT_CELLS = ("simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin")
@@ -265,12 +264,6 @@ def _sample_struts(values, off, h, band, p0, p1, start, count, out):  # pragma: 
 
 
 @njit(cache=True)
-def _sample_points(values, off, h, band, pts, out):  # pragma: no cover - jitted
-    for n in range(pts.shape[0]):
-        out[n] = trilinear(values, off, h, band, pts[n, 0], pts[n, 1], pts[n, 2])
-
-
-@njit(cache=True)
 def _newton(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     """Newton steps to the zero level from a point within the band."""
     for _ in range(8):
@@ -357,19 +350,6 @@ def _project(values, off, h, band, pts, c_origin, hc, nearest, out, normals):  #
 # ---------------------------------------------------------------------------------------------
 # validation
 # ---------------------------------------------------------------------------------------------
-def _check_cell_size(cell_size: float, h: float) -> float:
-    a = float(cell_size)
-    if not np.isfinite(a) or a <= 0:
-        raise ParameterError(f"cell_size must be a positive number of mm, got {cell_size!r}")
-    if a < 4 * h:
-        raise ParameterError(
-            f"cell_size {a:g} mm spans fewer than 4 voxels at voxel {h:g} mm; use a voxel of at "
-            f"most {a / 4:.3g} mm",
-            key="cell_size",
-        )
-    return a
-
-
 def _check_diameters(d: np.ndarray, a: float, h: float, where: np.ndarray | None) -> None:
     """Every strut diameter (mm) finite, > 0, below a/2 and at least 2 voxels."""
 
@@ -734,7 +714,7 @@ def strut_lattice(
     """
     h = solid.voxel
     _check_cell(cell)
-    a = _check_cell_size(cell_size, h)
+    a = check_cell_size(cell_size, h)
     if not callable(strut_diameter):
         try:
             d = float(strut_diameter)
@@ -759,7 +739,11 @@ def strut_lattice(
         )
     segs, radii = _subdivide(segs, radii, 2.0 * (radii + solid.band))
     net = capsules(segs, radii, like=solid)
-    return _fill_cavities(composite.intersection(net, solid), solid)
+    out = composite.intersection(net, solid)
+    # where struts meet the surface struts, the samples can enclose pockets of a few voxels
+    # (and struts thick enough to close a cell's windows enclose whole pores)
+    fill_closed_pores(out.values, solid, 0.25 * h)
+    return out
 
 
 def _network(
@@ -779,8 +763,7 @@ def _network(
     if not close_boundary:
         radius = _strut_radii(diameter, 0.5 * (p0 + p1)[has_inside], a, h)
         return np.stack([p0, p1], axis=1)[has_inside], radius
-    f_nodes = np.empty(len(nodes))
-    _sample_points(solid.values, solid.offset, h, solid.band, nodes, f_nodes)
+    f_nodes = trilinear_points(solid.values, solid.offset, h, solid.band, nodes)
     node_out = f_nodes >= 0
     keep = _prune_outside_dead_ends(pairs, node_out, ~has_inside)
     # only the struts in use are graded (and validated)
@@ -799,77 +782,6 @@ def _network(
     far = _coarse_far_field(solid, lo, hi, a)
     s_segs, s_radii = _surface_chains(solid, p0, p1, radius, ps[out], t0[out], t1[out], far)
     return np.concatenate([segs, s_segs]), np.concatenate([radii, s_radii])
-
-
-def _fill_cavities(ls: LevelSet, solid: LevelSet) -> LevelSet:
-    """Fill (in place) the pores that no path of outside samples joins to the box border.
-
-    Where struts meet the surface struts, the samples can enclose pockets of a few voxels (and
-    struts thick enough to close a cell's windows enclose whole pores); each would be a shell of
-    its own (a closed void, trapped powder or resin when printed), so they are made solid.
-    Pores are traced 6-connected, the conservative choice: a pocket joined to the outside only
-    through an edge or a corner is filled too.
-    """
-    _fill_enclosed(ls.values, solid.values, np.float32(0.25 * ls.voxel))
-    return ls
-
-
-@njit(cache=True)
-def _fill_enclosed(values, solid, floor):  # pragma: no cover - jitted
-    """Make inside (-max(value, floor)) every pore sample (outside the pattern, inside the
-    solid) that no 6-connected path of pore samples joins to a sample outside the solid.
-
-    Only the pores are flooded (outside the solid everything is open), from the pore samples
-    that touch the solid's outside or the box border.
-    """
-    nx, ny, nz = values.shape
-    n_pore = 0
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if values[i, j, k] >= 0 and solid[i, j, k] < 0:
-                    n_pore += 1
-    reached = np.zeros(values.shape, dtype=np.bool_)
-    stack = np.empty(n_pore, dtype=np.int64)
-    top = 0
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                if not (values[i, j, k] >= 0 and solid[i, j, k] < 0):
-                    continue
-                seed = i == 0 or j == 0 or k == 0 or i == nx - 1 or j == ny - 1 or k == nz - 1
-                if not seed:
-                    seed = (
-                        solid[i - 1, j, k] >= 0
-                        or solid[i + 1, j, k] >= 0
-                        or solid[i, j - 1, k] >= 0
-                        or solid[i, j + 1, k] >= 0
-                        or solid[i, j, k - 1] >= 0
-                        or solid[i, j, k + 1] >= 0
-                    )
-                if seed:
-                    reached[i, j, k] = True
-                    stack[top] = (i * ny + j) * nz + k
-                    top += 1
-    while top > 0:
-        top -= 1
-        q = stack[top]
-        k = q % nz
-        j = (q // nz) % ny
-        i = q // (ny * nz)
-        for d in range(6):
-            a, b, c = face_neighbour(i, j, k, d)
-            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and not reached[a, b, c]:
-                if values[a, b, c] >= 0 and solid[a, b, c] < 0:
-                    reached[a, b, c] = True
-                    stack[top] = (a * ny + b) * nz + c
-                    top += 1
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                v = values[i, j, k]
-                if v >= 0 and solid[i, j, k] < 0 and not reached[i, j, k]:
-                    values[i, j, k] = -max(v, floor)
 
 
 __all__ = ["UNIT_CELLS", "strut_lattice", "unit_cell_segments"]

@@ -43,6 +43,7 @@ from ..kernel import fields
 from ..kernel.levelset import LevelSet
 from .cells import PoreCells
 from .common import LatticeFrame, porosity
+from .tpms import TPMS_KINDS
 
 #: Poisson–Voronoi edge length per volume, in units of ρ^(2/3) (Meijering)
 VORONOI_EDGE_DENSITY = 5.832
@@ -218,12 +219,10 @@ class Model:
 def _block_measure(architecture: str, r: float, voxel: float, definition: str):
     """(porosity, mean pore diameter, cell size) of the periodic 2 × 2 × 2-cell block at ratio
     ``r``, cell ``BLOCK_CELL_VOXELS`` voxels, pattern frame at the world origin."""
-    from .api import TPMS
-
     c = BLOCK_CELL_VOXELS * voxel
     # samples 0 .. 2N-1 inside: exactly two cells of N samples along every axis
     block = fields.box([-0.5 * voxel] * 3, [2 * c - 0.5 * voxel] * 3, voxel, band=3 * voxel)
-    if architecture in TPMS:
+    if architecture in TPMS_KINDS:
         from .tpms import tpms_sheet
 
         pattern = tpms_sheet(block, architecture, c, r * c, None, rim=False)
@@ -238,13 +237,11 @@ def _block_measure(architecture: str, r: float, voxel: float, definition: str):
 def block_model(architecture: str, voxel: float, target_p: float | None, definition: str) -> Model:
     """The model calibrated on the periodic block: at the ratio meeting ``target_p`` there
     (bisection: porosity falls as the ratio grows), or at a middling ratio without one."""
-    from .api import TPMS
-
-    e = 1.0 if architecture in TPMS else 2.0
+    e = 1.0 if architecture in TPMS_KINDS else 2.0
     # the thinnest wall two voxels, a hair above so that r * c rounds to no less
     lo, hi = 2.0 * (1.0 + 1e-9) / BLOCK_CELL_VOXELS, 0.45
     if target_p is None:
-        r = 0.15 if architecture in TPMS else 0.25
+        r = 0.15 if architecture in TPMS_KINDS else 0.25
         p, d, c = _block_measure(architecture, r, voxel, definition)
     else:
         p_lo = _block_measure(architecture, lo, voxel, definition)

@@ -99,7 +99,7 @@ from scipy.spatial import cKDTree
 from ..errors import ParameterError
 from ..kernel.fields import capsules
 from ..kernel.levelset import DTYPE, LevelSet, overlap_slices
-from .common import LatticeFrame, frame_arrays
+from .common import LatticeFrame, check_cell_size, fill_closed_pores, frame_arrays
 
 #: the surfaces of :func:`tpms_sheet`
 TPMS_KINDS = ("gyroid", "schwarz-p", "schwarz-d", "neovius", "iwp", "fischer-koch-s", "lidinoid")
@@ -600,36 +600,6 @@ def _bridge(
     return max(n - 1, 0)
 
 
-def _fill_voids(values: np.ndarray, solid: LevelSet) -> int:
-    """Make solid every pore that does not reach the outside of the solid through
-    face-adjacent samples (a closed void would be a separate inner shell); in place.
-    Returns the number of voids filled."""
-    sol = solid.values.ravel() < 0
-    pore = (solid.values < 0) & (values >= 0)
-    lab, n = ndimage.label(pore)
-    if n == 0:
-        return 0
-    flat = np.flatnonzero(lab)
-    shape = solid.shape
-    ijk = np.unravel_index(flat, shape)
-    # a pore on the box border is open (the box normally holds the band, so there are none)
-    open_ = np.zeros(len(flat), dtype=bool)
-    for a in range(3):
-        open_ |= (ijk[a] == 0) | (ijk[a] == shape[a] - 1)
-    inner = flat[~open_]
-    near_out = np.zeros(len(inner), dtype=bool)
-    for st in (shape[1] * shape[2], shape[2], 1):
-        near_out |= ~sol[inner + st] | ~sol[inner - st]
-    open_[~open_] = near_out
-    fl = lab.ravel()[flat]
-    is_open = np.zeros(n + 1, dtype=bool)
-    is_open[fl[open_]] = True
-    void = flat[~is_open[fl]]
-    v = values.ravel()
-    v[void] = -np.maximum(v[void], np.float32(1e-3 * solid.voxel))
-    return int(n - np.count_nonzero(is_open[1:]))
-
-
 # ------------------------------------------------------------------------------------------
 # Entry point
 # ------------------------------------------------------------------------------------------
@@ -686,12 +656,12 @@ def tpms_sheet(
     h = solid.voxel
     blend = cell_size if isinstance(cell_size, CellBlend) else None
     if blend is not None:
-        levels = np.array([_checked_cell(c, h) for c in blend.levels], dtype=np.float64)
+        levels = np.array([check_cell_size(c, h) for c in blend.levels], dtype=np.float64)
         if blend.zone.shape != solid.shape or blend.weight.shape != solid.shape:
             raise ParameterError("the cell blend must be on the solid's box")
         cell, big = float(levels.min()), float(levels.max())
     else:
-        cell = big = _checked_cell(cell_size, h)
+        cell = big = check_cell_size(cell_size, h)
     origin, rot = frame_arrays(frame)
     if solid.is_empty:
         raise ParameterError("the solid scaffold is empty: nothing to make porous")
@@ -714,20 +684,8 @@ def tpms_sheet(
         t_min = 2.0 * float(half_t[solid.values < 0].min() if graded else half_t.flat[0])
         _edge_seam(values, solid, half_t, graded, t_min)
         _bridge(values, solid, half_t, graded, big)
-        _fill_voids(values, solid)
+        fill_closed_pores(values, solid, 1e-3 * h)
     return LevelSet(values, solid.offset, h, solid.band)
-
-
-def _checked_cell(cell_size: float, voxel: float) -> float:
-    cell = float(cell_size)
-    if not (np.isfinite(cell) and cell > 0):
-        raise ParameterError(f"cell_size must be a positive number of mm, got {cell_size!r}")
-    if cell < 4.0 * voxel:
-        raise ParameterError(
-            f"cell_size {cell:g} mm is below 4 voxels ({4.0 * voxel:g} mm at voxel {voxel:g} mm)",
-            key="cell_size",
-        )
-    return cell
 
 
 __all__ = [

@@ -48,7 +48,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
-from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Voronoi, cKDTree
@@ -56,7 +55,8 @@ from scipy.spatial import Voronoi, cKDTree
 from ..errors import ParameterError
 from ..kernel import fields
 from ..kernel.levelset import DTYPE, LevelSet
-from ..kernel.sampling import trilinear
+from ..kernel.sampling import trilinear, trilinear_points
+from .common import fill_closed_pores
 
 Diameter = float | Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
@@ -165,7 +165,7 @@ class _Geometry:
         """Signed distance (negative inside) at world points where it is below the band, a
         lower bound of it elsewhere (the band, or the distance to the bounding box)."""
         s = self.solid
-        sd = -_trilinear(self.depth_grid, s.offset.astype(np.float64), s.voxel, pts, -s.band)
+        sd = -trilinear_points(self.depth_grid, s.offset, s.voxel, -s.band, pts)
         to_box = np.linalg.norm(np.maximum(np.maximum(self.lo - pts, pts - self.hi), 0.0), axis=1)
         return np.where(to_box > 0, np.maximum(sd, to_box), sd)
 
@@ -334,19 +334,6 @@ def _deepen(geo: _Geometry, cap: float) -> None:
     front = np.flatnonzero((geo.foot_grid >= 0) & (geo.dist2_grid >= limit))
     geo.cap = float(cap)
     _propagate(geo, front)
-
-
-@njit(cache=True, parallel=True)
-def _trilinear_many(grid, off, h, pts, outside):  # pragma: no cover - jitted
-    out = np.empty(pts.shape[0])
-    for q in prange(pts.shape[0]):
-        out[q] = trilinear(grid, off, h, outside, pts[q, 0], pts[q, 1], pts[q, 2])
-    return out
-
-
-def _trilinear(grid, off, h, pts, outside) -> np.ndarray:
-    pts = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 3)
-    return _trilinear_many(grid, off, float(h), pts, float(outside))
 
 
 @njit(cache=True, parallel=True)
@@ -571,7 +558,7 @@ def _clip(
     first = np.cumsum(ns) - ns
     t = (np.arange(len(eid)) - first[eid]) / (ns[eid] - 1)
     p = a[eid] + t[:, None] * (b - a)[eid]
-    g = _trilinear(geo.depth_grid, geo.solid.offset.astype(np.float64), h, p, -geo.solid.band)
+    g = trilinear_points(geo.depth_grid, geo.solid.offset, h, -geo.solid.band, p)
     g -= 0.5 * _diameter_at(diameter, p)  # g >= 0: inside the shrunk solid
     inside = g >= 0
     is_first = np.zeros(len(eid), dtype=bool)
@@ -855,25 +842,6 @@ def _tube_field(geo: _Geometry, dia: _Diagram, diameter: Diameter, d_max: float)
     return out
 
 
-def _fill_cavities(ls: LevelSet) -> int:
-    """Fill the pores that are closed off (outside samples not 6-connected to the box's
-    border), in place: where struts almost touch they leave sub-voxel pockets that the mesher
-    would turn into inner shells. Returns the number of samples filled."""
-    outside = ls.values >= 0
-    lab, n = ndimage.label(outside)
-    if n <= 1:
-        return 0
-    border = np.zeros(n + 1, dtype=bool)
-    for a in range(3):
-        for sl in (0, -1):
-            border[np.unique(np.take(lab, sl, axis=a))] = True
-    border[0] = True
-    closed = ~border[lab]
-    vals = ls.values[closed]
-    ls.values[closed] = -np.maximum(vals, DTYPE(1e-3 * ls.voxel))
-    return int(closed.sum())
-
-
 # -------------------------------------------------------------------------------------------
 # public builders
 # -------------------------------------------------------------------------------------------
@@ -958,7 +926,8 @@ def voronoi_struts(
         tubes = _tube_field(geo, dia, strut_diameter, d_max)
         flat[geo.active] = np.minimum(flat[geo.active], tubes)
     np.maximum(out.values, solid.values, out=out.values)
-    _fill_cavities(out)
+    # where struts almost touch they leave sub-voxel pockets the mesher would turn into shells
+    fill_closed_pores(out.values, solid, 1e-3 * solid.voxel)
     if out.is_empty:
         raise ParameterError(
             f"no Voronoi strut fits in the solid: {len(seeds)} seeds, strut diameter "

@@ -1,15 +1,20 @@
-"""``bonescaffold demo``: the built-in phantom case end to end, and the example recipe."""
+"""``bonescaffold demo``: the built-in cases as recipes (the phantom, the femur malunion), run
+end to end, and the example recipe."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
+from ..cases.femur_malunion import N_LAYERS, MalunionCase, femur_malunion
+from ..errors import InputError, ParameterError
 from .recipe import Recipe
+from .run import RunResult, run_recipe
 
-#: the demo's lattice spacing (mm): ~17 s warm on 2 cores (0.2 mm, clinical: ~40 s), leaving
-#: room for Numba's one-time compilation on a fresh checkout within the two-minute budget
+#: the demo's lattice spacing (mm): coarser than a clinical 0.2 mm, so that the built-in case
+#: runs end to end in seconds
 DEMO_VOXEL_MM = 0.3
 
 
@@ -154,41 +159,85 @@ def example_recipe_text(seed: int = 0, *, two_bodies: bool = True) -> str:
     return "\n".join(out)
 
 
-def _table(rows: list[tuple], header: tuple) -> str:
-    cols = list(zip(header, *rows, strict=True))
-    widths = [max(len(str(c)) for c in col) for col in cols]
-    line = "  ".join(f"{h:<{w}}" for h, w in zip(header, widths, strict=True))
-    out = [line, "  ".join("-" * w for w in widths)]
-    out += ["  ".join(f"{str(c):<{w}}" for c, w in zip(r, widths, strict=True)) for r in rows]
-    return "\n".join(out)
+def run_demo(out: Path, voxel: float | None = None, **hooks) -> RunResult:
+    """``bonescaffold demo``: the phantom recipe at the demo's voxel (or ``voxel``) into
+    ``out``; ``hooks`` are :func:`~bonescaffold.workflow.run.run_recipe`'s progress hooks."""
+    return run_recipe(phantom_recipe(voxel=voxel or DEMO_VOXEL_MM), out, **hooks)
 
 
-def run_demo(out: Path, voxel: float | None = None, quiet: bool = False) -> int:
-    from .run import run_recipe
+# ------------------------------------------------------------------------------------------
+# the design
+# ------------------------------------------------------------------------------------------
+def femur_recipe(
+    mesh_path: str | Path,
+    seed: int = 0,
+    *,
+    voxel: float = 0.3,
+    porous: dict | None = None,
+    case: MalunionCase | None = None,
+):
+    """The two-body design of the case as a :class:`~bonescaffold.workflow.recipe.Recipe`:
+    its ROI, one approach per defect (body A lateral, body B anterior, both normal to the
+    shaft), the default split plane, a flange per body (8 mm wide, 1.5 mm thick, two screw
+    holes), :data:`N_LAYERS` cavity planes, clearance −0.1 mm (paper section 2.4), and the
+    architectures ``porous`` (``{"a": {...}, "b": {...}}`` as ``[porous.a]``/``[porous.b]``
+    tables; default none: solid bodies).
 
-    return run_recipe(phantom_recipe(voxel=voxel or DEMO_VOXEL_MM), out, quiet=quiet)
+    ``mesh_path`` is the case's bone mesh as written (:meth:`MalunionCase.mesh`, the same
+    ``seed``); ``case`` the case already built, to save building it again.
+
+    Raises
+    ------
+    ParameterError
+        A value the recipe refuses (``voxel``, a ``porous`` key), naming the key.
+    """
+
+    if not Path(mesh_path).is_file():
+        raise InputError("the case's bone mesh is not there: write case.mesh() first", mesh_path)
+    c = femur_malunion(seed) if case is None else case
+    flanges = [
+        {"line": c.flange_lines[i].tolist(), "width": 8.0, "thickness": 1.5, "screw_holes": 2,
+         "body": body}
+        for i, body in enumerate(("a", "b"))
+    ]  # fmt: skip
+    data = {
+        "input": {"mesh": str(mesh_path)},
+        "voxel": voxel,
+        "roi": {"p0": c.roi_p0.tolist(), "p1": c.roi_p1.tolist(), "radius": c.roi_radius},
+        "cavity": {"n_layers": N_LAYERS, "convexity": 0.0},
+        "approach": [{"angle_deg": a, "elevation_deg": e} for a, e in c.approaches],
+        "flange": flanges,
+        "clearance_mm": -0.1,
+        "porous": porous or {},
+    }
+    try:
+        return Recipe.model_validate(data)
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        key = ".".join(str(p) for p in e["loc"]) or "(recipe)"
+        msg = e["msg"].removeprefix("Value error, ")
+        raise ParameterError(f"key {key}: {msg}") from exc
 
 
-def print_summary(report: dict, out: Path, seconds: float) -> None:
-    rows = []
-    for name, b in report["bodies"].items():
-        pd = b.get("pore_diameter_mm") or {}
-        rows.append(
-            (
-                name,
-                b.get("architecture", "solid"),
-                f"{b['solid_volume_mm3']:.0f}",
-                f"{100 * b['porosity']:.1f}" if b.get("porosity") is not None else "-",
-                f"{pd['mean']:.2f}" if pd.get("n") else "-",
-                f"{b['triangles']:,}",
-                "yes" if b["printability"]["printable"] else "NO",
-                f"{b['insertion_max_overlap_mm3']:.3f}",
-            )
-        )
-    head = ("body", "architecture", "solid mm3", "porosity %", "pore mm", "triangles",
-            "printable", "max overlap mm3")  # fmt: skip
-    print(_table(rows, head))
-    print(f"insertion order: {' then '.join(report['order'])}")
-    for w in report.get("warnings", []):
-        print(f"warning: {w}")
-    print(f"outputs in {out}/ ({seconds:.1f} s); open {out}/report.html")
+def case_mesh_path(out: str | Path, seed: int = 0) -> Path:
+    """Where :func:`run_femur_demo` writes the case's bone mesh in its output folder."""
+    return Path(out) / f"femur_malunion_seed{int(seed)}.stl"
+
+
+def run_femur_demo(
+    out: str | Path, voxel: float | None = None, seed: int = 0, **hooks
+) -> RunResult:
+    """``bonescaffold demo --case femur``: write the case's bone mesh into ``out`` and run its
+    two-body recipe there (the demo's architectures: a Voronoi body A and a gyroid body B, at
+    the demo's voxel unless ``voxel`` is given). The mesh is byte-identical on every run, so
+    the stage cache in ``out/.cache`` (keyed by the input's SHA-256) stays valid."""
+    from ..mesh.io import write_mesh
+    from .recipe import check_resources
+
+    case = femur_malunion(seed)
+    path = case_mesh_path(out, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_mesh(case.mesh(), path)
+    recipe = femur_recipe(path, seed, voxel=voxel or DEMO_VOXEL_MM, porous=DEMO_POROUS, case=case)
+    check_resources(recipe)
+    return run_recipe(recipe, Path(out), **hooks)

@@ -31,9 +31,12 @@ from ..errors import BonescaffoldError
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
 CACHE_VERSION = 6
-#: a disk entry: this, the pickle, then ``_TRAILER`` (the pickle's length and SHA-256)
+#: a disk entry: this, the pickle, then :data:`CACHE_TRAILER`
 CACHE_MAGIC = b"bonescaffold-cache\x00"
-_TRAILER = struct.Struct("<Q32s")
+#: the end of a disk entry: the pickle's length in bytes (little-endian uint64) and its
+#: SHA-256 digest (32 bytes); an entry whose trailer does not match its pickle is a miss
+#: (and is deleted)
+CACHE_TRAILER = struct.Struct("<Q32s")
 #: share of the machine's RAM the in-memory results may hold before old ones are dropped,
 MEMORY_SHARE = 0.4
 #: and at most this much: beyond the current recipe's results that is ~4 two-body edits at
@@ -210,7 +213,7 @@ class Graph:
         none or it is damaged (then it is deleted, so that the stage's run replaces it)."""
         try:
             with open(path, "rb") as fh:
-                n = os.fstat(fh.fileno()).st_size - len(CACHE_MAGIC) - _TRAILER.size
+                n = os.fstat(fh.fileno()).st_size - len(CACHE_MAGIC) - CACHE_TRAILER.size
                 if n < 0 or fh.read(len(CACHE_MAGIC)) != CACHE_MAGIC:
                     raise ValueError("not a cache entry")
                 # verify before unpickling: a torn pickle can load as a wrong result
@@ -221,7 +224,7 @@ class Graph:
                         raise ValueError("truncated")
                     sha.update(chunk)
                     left -= len(chunk)
-                if _TRAILER.unpack(fh.read(_TRAILER.size)) != (n, sha.digest()):
+                if CACHE_TRAILER.unpack(fh.read(CACHE_TRAILER.size)) != (n, sha.digest()):
                     raise ValueError("checksum mismatch")
                 fh.seek(len(CACHE_MAGIC))
                 return True, pickle.load(fh)
@@ -242,7 +245,7 @@ class Graph:
                 fh.write(CACHE_MAGIC)
                 hashed = _HashingWriter(fh)
                 pickle.dump(result, hashed, protocol=pickle.HIGHEST_PROTOCOL)
-                fh.write(_TRAILER.pack(hashed.nbytes, hashed.sha.digest()))
+                fh.write(CACHE_TRAILER.pack(hashed.nbytes, hashed.sha.digest()))
         except DiskFullError as err:
             folder = path.parent
             raise err.renamed(

@@ -37,6 +37,9 @@ RUN_SHARE_OF_RAM = 0.8
 #: when it does not fit, the voxel is what to change
 PLAUSIBLE_ROI_MM = 400.0
 
+#: margin (mm) around the ROI cylinder kept of the bone, for shadows cast from just outside it
+BONE_MARGIN_MM = 15.0
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -222,7 +225,6 @@ def check_resources(recipe: Recipe, path: str | Path = "<recipe>", text: str = "
     import psutil
 
     from ..kernel.levelset import DEFAULT_BAND_VOXELS, DTYPE, index_box
-    from .stages import BONE_MARGIN_MM  # imported here: stages imports this module
 
     h = recipe.voxel
     lo, hi = recipe.roi.bounds()

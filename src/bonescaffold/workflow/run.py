@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -334,32 +335,34 @@ def _write_sections(folder: Path, wf: Workflow, bodies, solids, ins) -> dict[str
     return images
 
 
-def run_recipe(recipe: Recipe, out: Path, *, quiet: bool = False, cache: bool = True) -> int:
-    """``bonescaffold run``: compute (reusing the stage cache in DIR/.cache), write, summarise."""
-    import time
+@dataclass(frozen=True)
+class RunResult:
+    """What :func:`run_recipe` wrote: the report (as in ``report.json``), where, how long."""
 
-    from .demo import print_summary
+    report: dict
+    out: Path
+    seconds: float
+
+
+def run_recipe(
+    recipe: Recipe,
+    out: Path,
+    *,
+    cache: bool = True,
+    on_start: Callable[[str], None] | None = None,
+    on_done: Callable[[str, float], None] | None = None,
+) -> RunResult:
+    """``bonescaffold run``: compute (reusing the stage cache in ``out/.cache`` unless
+    ``cache`` is False) and write the output folder.
+
+    ``on_start(stage)`` and ``on_done(stage, seconds)`` are told of each stage computed (not of
+    those the cache holds).
+    """
+    import time
 
     t0 = time.perf_counter()
     out = Path(out)
     wf = Workflow(recipe, cache_dir=out / ".cache" if cache else None)
-    running: list[str] = []  # the stage whose progress line is open
-    if not quiet:
-
-        def start(name: str) -> None:
-            print(f"  {name} ...", end="", file=sys.stderr, flush=True)
-            running[:] = [name]
-
-        def done(name: str, dt: float) -> None:
-            print(f" {dt:.2f} s", file=sys.stderr, flush=True)
-            running.clear()
-
-        wf.graph.on_start, wf.graph.on_done = start, done
-    try:
-        report = write_outputs(wf, out)
-    except BaseException:
-        if running:  # end the open progress line: the error is a line of its own
-            print(" stopped", file=sys.stderr, flush=True)
-        raise
-    print_summary(report, out, time.perf_counter() - t0)
-    return 0
+    wf.graph.on_start, wf.graph.on_done = on_start, on_done
+    report = write_outputs(wf, out)
+    return RunResult(report, out, time.perf_counter() - t0)

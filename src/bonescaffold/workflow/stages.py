@@ -15,7 +15,7 @@ import numpy as np
 from ..design import approach as approach_mod
 from ..design import cavity_fill, flanges, split
 from ..design.finish import FinishedBody, finish_body
-from ..design.frame import Cylinder
+from ..design.frame import Cylinder, Frame
 from ..design.roi import isolate_roi
 from ..design.split import GAP_VOXELS
 from ..errors import ParameterError
@@ -24,10 +24,7 @@ from ..kernel.levelset import LevelSet, resize
 from ..kernel.single_shell import single_shell
 from ..kernel.sweep import sweep
 from .graph import Stage
-from .recipe import Recipe
-
-#: margin (mm) around the ROI cylinder kept of the bone, for shadows cast from just outside it
-BONE_MARGIN_MM = 15.0
+from .recipe import BONE_MARGIN_MM, Recipe
 
 
 @dataclass
@@ -337,7 +334,9 @@ def porous_stage(p: dict, finished: FinishedBody, bone: LevelSet):
     from ..porous.common import LatticeFrame
 
     cyl = Cylinder(**p["roi"])
-    frame = LatticeFrame.aligned(cyl.axis, origin=np.asarray(cyl.p0))
+    # the pattern's z' along the ROI axis, through its first end
+    origin = np.asarray(cyl.p0, dtype=np.float64)
+    frame = LatticeFrame(origin, Frame.from_axis(origin, np.asarray(cyl.axis, np.float64)).matrix)
     return make_porous(
         finished.solid, PorousParams(**p["porous"]), finished.region, frame=frame, bone=bone
     )

@@ -65,7 +65,6 @@ workers died ``distributed.scheduler.allowed-failures`` + 1 times is an ``error`
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import itertools
@@ -73,11 +72,10 @@ import json
 import math
 import os
 import re
-import sys
 import time
 import tomllib
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,6 +95,8 @@ FOLDER_DIGITS = 12
 MAX_DESIGNS = 10_000
 #: Dask retries of a task that raised something other than a refusal
 DEFAULT_RETRIES = 2
+#: ``on_progress(done, total, counts)``: designs finished, designs run, counts by outcome
+Progress = Callable[[int, int, dict[str, int]], None]
 DONE_NAME = "done.json"
 DONE_VERSION = 1
 #: test hook: a folder; the first attempt of each design ends its worker process (os._exit)
@@ -615,18 +615,19 @@ def run_study(
     cache_dir: str | Path | None = None,
     retries: int = DEFAULT_RETRIES,
     threads: int | None = None,
-    quiet: bool = False,
+    on_progress: Progress | None = None,
 ) -> StudyResult:
     """Expand ``study``, run what is not done yet on Dask, write the results table and page.
 
     ``client``: an existing :class:`distributed.Client` (else :func:`connect` makes one from
     ``scheduler`` / ``workers`` and chooses ``threads``). The stage cache is ``out/.cache``
     unless ``cache_dir`` (or none, ``cache=False``). ``threads``: Numba threads per design
-    (None: Numba's default, every core of the worker's machine).
+    (None: Numba's default, every core of the worker's machine). ``on_progress(done, total,
+    counts)`` is told of each design finished (``counts``: by outcome, ok / refused / error).
     """
     return run_designs(
         expand_study(study), out, client=client, scheduler=scheduler, workers=workers,
-        cache=cache, cache_dir=cache_dir, retries=retries, threads=threads, quiet=quiet,
+        cache=cache, cache_dir=cache_dir, retries=retries, threads=threads, on_progress=on_progress,
         title=study.path.name,
     )  # fmt: skip
 
@@ -642,7 +643,7 @@ def run_designs(
     cache_dir: str | Path | None = None,
     retries: int = DEFAULT_RETRIES,
     threads: int | None = None,
-    quiet: bool = False,
+    on_progress: Progress | None = None,
     title: str = "study",
 ) -> StudyResult:
     """:func:`run_study` for designs already expanded."""
@@ -668,7 +669,7 @@ def run_designs(
                 client, threads = stack.enter_context(connect(scheduler, workers))
             tasks = {i: DesignTask(designs[i], str(out), cache_path and str(cache_path),
                                    threads) for i in _interleaved(designs, todo)}  # fmt: skip
-            rows.update(_gather(client, tasks, retries, quiet))
+            rows.update(_gather(client, tasks, retries, on_progress))
         result.computed = [designs[i].folder for i in todo]
     result.rows = [rows[i] for i in range(len(designs))]
     write_results(out, result.rows, title=title)
@@ -687,10 +688,9 @@ def _interleaved(designs: list[Design], todo: list[int]) -> list[int]:
     return [i for wave in waves for i in wave if i is not None]
 
 
-def _gather(client, tasks: dict[int, DesignTask], retries: int, quiet: bool) -> dict:
-    """Submit one task per design and collect the rows as they finish (progress on stderr)."""
+def _gather(client, tasks: dict[int, DesignTask], retries: int, on_progress) -> dict:
+    """Submit one task per design and collect the rows as they finish."""
     from distributed import as_completed
-    from tqdm import tqdm
 
     index = {}
     for i, task in tasks.items():
@@ -700,15 +700,14 @@ def _gather(client, tasks: dict[int, DesignTask], retries: int, quiet: bool) -> 
         index[fut.key] = (i, fut)
     rows: dict[int, dict[str, Any]] = {}
     counts = {"ok": 0, "refused": 0, "error": 0}
-    with tqdm(total=len(tasks), desc="designs", unit="design", disable=quiet,
-              file=sys.stderr, dynamic_ncols=True) as bar:  # fmt: skip
-        for fut in as_completed([f for _, f in index.values()]):
-            i, _ = index[fut.key]
-            rows[i] = _row_of(fut, tasks[i].design)
-            counts[rows[i]["outcome"]] += 1
-            bar.set_postfix(counts, refresh=False)
-            bar.update()
-            fut.release()
+    report = on_progress or (lambda done, total, counts: None)
+    report(0, len(tasks), dict(counts))
+    for fut in as_completed([f for _, f in index.values()]):
+        i, _ = index[fut.key]
+        rows[i] = _row_of(fut, tasks[i].design)
+        counts[rows[i]["outcome"]] += 1
+        report(len(rows), len(tasks), dict(counts))
+        fut.release()
     return rows
 
 
@@ -843,97 +842,3 @@ name = "bcc"
 # a range, stop included: { start = 6.0, stop = 10.0, step = 2.0 } or { ..., num = 3 }
 # "approach.0.angle_deg" = { start = -20.0, stop = 20.0, step = 20.0 }
 """
-
-
-def cmd_study_init(args: argparse.Namespace) -> int:
-    """``bonescaffold study init STUDY.toml``: write the commented example."""
-    path = Path(args.path)
-    if path.exists() and not args.force:
-        raise BonescaffoldError("already exists (pass --force to overwrite)", path)
-    write_text_atomic(path, example_study_text())
-    print(f"wrote {path}: the phantom × 4 configurations; `bonescaffold study {path} --out DIR`")
-    return 0
-
-
-def cmd_study(args: argparse.Namespace) -> int:
-    """``bonescaffold study STUDY.toml --out DIR``: run the study, print its summary."""
-    if args.target == "init":
-        if args.path is None:
-            raise ParameterError("bonescaffold study init STUDY.toml: name the file to write")
-        return cmd_study_init(args)
-    if args.path is not None:
-        raise ParameterError(f"unexpected argument {args.path!r} (study STUDY.toml --out DIR)")
-    if args.out is None:
-        raise ParameterError("bonescaffold study STUDY.toml: --out DIR is required")
-    if args.retries < 0:
-        raise ParameterError(f"--retries must be at least 0, got {args.retries}")
-    study = load_study(args.target, voxel=args.voxel)
-    quiet = getattr(args, "quiet", False)
-    res = run_study(
-        study, args.out, scheduler=args.scheduler, workers=args.workers, cache=not args.no_cache,
-        cache_dir=args.cache_dir, retries=args.retries, quiet=quiet,
-    )  # fmt: skip
-    out = Path(args.out)
-    print(
-        f"{len(res.rows)} designs: {res.count('ok')} ok, {res.count('refused')} refused, "
-        f"{res.count('error')} errors ({len(res.computed)} run now, {len(res.reused)} already "
-        f"done; {res.seconds:.1f} s)"
-    )
-    for r in res.rows:
-        if r["outcome"] != "ok":
-            print(f"  {r['case']}/{r['design']} {r['outcome']}: {r['reason']}")
-    print(f"results in {out}/results.csv, {out}/results.parquet; open {out}/study.html")
-    return 0
-
-
-def add_study_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``study`` (and ``study init``) to the ``bonescaffold`` command's subparsers."""
-    s = subparsers.add_parser(
-        "study",
-        help="run a design study (cases × configurations) on Dask; `study init` writes one",
-        description="`bonescaffold study init STUDY.toml` writes a commented example; "
-        "`bonescaffold study STUDY.toml --out DIR` runs every design not done yet.",
-    )
-    s.add_argument("target", metavar="STUDY.toml | init", help="the study file, or `init`")
-    s.add_argument("path", nargs="?", default=None, help="with init: the study file to write")
-    s.add_argument(
-        "--out", type=Path, default=None, metavar="DIR", help="the study's output folder"
-    )
-    s.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help="local cluster workers (default: one per core)",
-    )
-    s.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="a running Dask scheduler's address (tcp://host:8786) instead",
-    )
-    s.add_argument(
-        "--voxel",
-        type=float,
-        default=None,
-        metavar="V",
-        help="every design at this voxel (mm), after the configurations",
-    )
-    s.add_argument(
-        "--cache-dir",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="the stage cache the tasks share (default: DIR/.cache)",
-    )
-    s.add_argument("--no-cache", action="store_true", help="no stage cache")
-    s.add_argument(
-        "--retries",
-        type=int,
-        default=DEFAULT_RETRIES,
-        metavar="N",
-        help="Dask retries of a task that crashed (not of a refusal)",
-    )
-    s.add_argument("--force", action="store_true", help="with init: overwrite the file")
-    s.set_defaults(func=cmd_study)
-    return s

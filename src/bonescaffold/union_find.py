@@ -1,4 +1,4 @@
-"""Union-find over integer labels (components of samples, runs, cells), in Numba.
+"""Union-find over integer labels (components of samples, runs, cells, faces), in Numba.
 
 The root of a set is its smallest member: unions keep the smaller root, so labellings built on
 it do not depend on the order of the unions' arguments or on the number of threads.
