@@ -750,8 +750,9 @@ def levelset_to_mesh(
         if shortest_edge_f32(dv, df) < min_edge:  # the same for the new edges
             dv, df = decimate(verts, faces, ls, rounding=float32_rounding(ls), **kw)
             _assert_floor(dv, df, min_edge)
-        verts, faces = dv, df
-    return Mesh(verts, faces)
+        return Mesh(dv, df)
+    # every triangle in one lattice cell: the checker proves it from the cells (fast)
+    return Mesh(verts, faces, lattice_voxel=h)
 
 
 @nb.njit(cache=True, parallel=True)

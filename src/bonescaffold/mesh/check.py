@@ -8,7 +8,9 @@
 * :mod:`.topology`: edges, boundary / non-manifold / misoriented edges, vertex fans, shells,
   duplicate faces, short edges.
 * :mod:`.predicates`: exact zero-area faces (and the exact orientation predicates).
-* :mod:`.intersection`: exact self-intersecting face pairs.
+* :mod:`.intersection`: exact self-intersecting face pairs; for a mesh that claims to be
+  contoured on a voxel lattice (``Mesh.lattice_voxel``), :mod:`.lattice_intersection` finds
+  the same pairs from its cells once it has verified the claim.
 
 Conventions
 -----------
@@ -34,6 +36,7 @@ from .intersection import (
     intersecting_pairs,
     self_intersecting_pairs,
 )
+from .lattice_intersection import lattice_intersecting_pairs
 from .predicates import coords_safe, zero_area_faces
 from .topology import (
     duplicate_faces,
@@ -146,7 +149,12 @@ def check_mesh(
     pairs = np.zeros((0, 2), dtype=np.int64)
     n_exact = 0
     if self_intersections and len(wf) > 1:
-        pairs, n_exact = intersecting_pairs(wv, wf, zero_area)
+        found = None
+        if mesh.lattice_voxel is not None and not zero_area.any() and coords_safe(wv):
+            # a marching-cubes mesh: only triangles of one lattice cell can intersect, once its
+            # structure is verified (None: it is not; the general test decides)
+            found = lattice_intersecting_pairs(wv, wf, mesh.lattice_voxel)
+        pairs, n_exact = found if found is not None else intersecting_pairs(wv, wf, zero_area)
     if n_exact:
         notes.append(f"{n_exact} face pairs decided in exact rational arithmetic")
     n_si = int(np.unique(pairs).size)

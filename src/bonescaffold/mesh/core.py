@@ -23,6 +23,9 @@ class Mesh:
     vertices: np.ndarray
     faces: np.ndarray
     name: str = field(default="", compare=False)
+    #: the voxel (mm) of the lattice a marching-cubes mesh was contoured on, or None: a claim
+    #: the checker verifies before it uses it (:mod:`bonescaffold.mesh.lattice_intersection`)
+    lattice_voxel: float | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(

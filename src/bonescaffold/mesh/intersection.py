@@ -342,8 +342,12 @@ def _segment_vs_face(V, x, y, z, p, q, r, ws):
 
 
 @njit(cache=True)
-def _pair_test(V, F, flagged, i, j, ws):
-    """Faces i and j intersect (beyond what they share): 1, 0 or AMBIG (decide exactly)."""
+def pair_test(V, F, flagged, i, j, ws):
+    """Faces i and j intersect (beyond what they share): 1, 0 or AMBIG (decide exactly).
+
+    ``V`` welded vertices (mm), ``F`` faces, ``flagged`` the zero-area faces (decided by the
+    general test), ``ws`` a workspace of :data:`~bonescaffold.mesh.predicates.WS_SIZE` floats
+    (or none: then undecided predicates give AMBIG)."""
     ns = 0
     s0i = s0j = s1i = s1j = 0  # positions of the first two shared vertices in faces i, j
     oi = 0  # position in face i of a vertex that j does not have
@@ -524,7 +528,7 @@ def _scan_bucket(b, geo, cells, grid, ws, out, w):
             if cx + dims[0] * (cy + dims[1] * cz) != kx:
                 continue
             tested += 1
-            r = _pair_test(V, F, flagged, i, j, ws)
+            r = pair_test(V, F, flagged, i, j, ws)
             if r == 0:
                 continue
             if write:
@@ -569,7 +573,7 @@ def _all_pairs_codes(V, F, flagged, exact):
     rows = []
     for i in range(m):
         for j in range(i + 1, m):
-            r = _pair_test(V, F, flagged, i, j, ws)
+            r = pair_test(V, F, flagged, i, j, ws)
             if r != 0:
                 rows.append((i, j, r))
     out = np.empty((len(rows), 3), dtype=np.int64)
@@ -587,7 +591,7 @@ def brute_force_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     zero = zero_area_faces(V, F, coords_safe(V))
     flagged = np.ascontiguousarray(zero if coords_safe(V) else np.ones(len(F)), dtype=np.bool_)
     res = _all_pairs_codes(V, F, flagged, coords_safe(V))
-    return _resolve(V, F, res)[0]
+    return resolve_pairs(V, F, res)[0]
 
 
 @dataclass
@@ -702,11 +706,12 @@ def intersecting_pairs(
     flagged = np.ascontiguousarray(zero_area if safe else np.ones(len(F)), dtype=np.bool_)
     lo, hi, ext = _face_boxes(V, F)
     res, _ = _candidate_results(V, F, flagged, lo, hi, ext, numba_exact and safe)
-    return _resolve(V, F, res)
+    return resolve_pairs(V, F, res)
 
 
-def _resolve(V: np.ndarray, F: np.ndarray, res: np.ndarray) -> tuple[np.ndarray, int]:
-    """Decide the undecided rows of ``res`` (i, j, code) exactly; sorted intersecting pairs."""
+def resolve_pairs(V: np.ndarray, F: np.ndarray, res: np.ndarray) -> tuple[np.ndarray, int]:
+    """Decide the undecided rows of ``res`` (i, j, code of :func:`pair_test`) exactly: the
+    sorted intersecting pairs, and how many were decided in rational arithmetic."""
     hit = res[res[:, 2] == 1, :2]
     undecided = res[res[:, 2] == AMBIG, :2]
     if len(undecided):

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from fractions import Fraction
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 __all__ = [
     "AMBIG",
@@ -342,14 +342,17 @@ def coords_safe(V: np.ndarray) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _face_degeneracy(V, F, exact):
-    """(m,) uint8: 0 non-degenerate, 1 exactly zero area, 2 undecided (only if not ``exact``)."""
+    """(m,) uint8: 0 non-degenerate, 1 exactly zero area, 2 undecided (only if not ``exact``).
+    Parallel over chunks of faces, each with its own workspace."""
     m = F.shape[0]
     out = np.empty(m, dtype=np.uint8)
-    ws = np.empty(WS_SIZE if exact else 0)
-    for f in range(m):
-        out[f] = _face_code(V, F, f, ws)
+    nchunk = max(1, min(m, 256))
+    for c in prange(nchunk):
+        ws = np.empty(WS_SIZE if exact else 0)
+        for f in range(c * m // nchunk, (c + 1) * m // nchunk):
+            out[f] = _face_code(V, F, f, ws)
     return out
 
 

@@ -46,7 +46,9 @@ def as_stored(mesh: Mesh) -> Mesh:
     the 3MF writer then prints exactly too. Checking this mesh proves the files as written
     (edges, degeneracies and self-intersections after the rounding, not before)."""
     v = stored_vertices(mesh, "float32")
-    return mesh if np.array_equal(v, mesh.vertices) else Mesh(v, mesh.faces)
+    if np.array_equal(v, mesh.vertices):
+        return mesh
+    return Mesh(v, mesh.faces, lattice_voxel=mesh.lattice_voxel)
 
 
 def shortest_edge(vertices: np.ndarray, faces: np.ndarray, *, float32: bool = False) -> float:

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..union_find import find, union
 from .adjacency import bucket_by_vertex
@@ -52,48 +52,64 @@ class Topology:
     self_loops: int
 
 
-@njit(cache=True)
-def _edge_table(faces, V):
-    """Group the 3m half-edges into undirected edges (O(m), cache-friendly).
-
-    Half-edges are bucketed by their lower vertex, then matched by the other vertex within
-    the (small) bucket. Edge ids follow the lower vertex: deterministic.
-    """
+@njit(cache=True, parallel=True)
+def _half_edges(faces):  # pragma: no cover - jitted
+    """Per half-edge its lower vertex (-1 for a loop) and its upper one; the number of loops."""
     m = faces.shape[0]
-    n_vertices = V.shape[0]
-    nh = 3 * m
-    lower = np.empty(nh, dtype=np.int64)
-    upper = np.empty(nh, dtype=np.int64)
+    lower = np.empty(3 * m, dtype=np.int64)
+    upper = np.empty(3 * m, dtype=np.int64)
     loops = 0
-    for f in range(m):
+    for f in prange(m):
         for i in range(3):
             u = faces[f, i]
             v = faces[f, (i + 1) % 3]
-            h = 3 * f + i
-            lower[h] = min(u, v) if u != v else -1
-            upper[h] = max(u, v)
+            lower[3 * f + i] = min(u, v) if u != v else -1
+            upper[3 * f + i] = max(u, v)
             loops += u == v
-    start, order = bucket_by_vertex(lower, n_vertices)
+    return lower, upper, loops
+
+
+@njit(cache=True, parallel=True)
+def _edges_per_vertex(start, order, upper):  # pragma: no cover - jitted
+    """Distinct upper vertices among each vertex's half-edges: its number of edges."""
+    n = start.shape[0] - 1
+    out = np.zeros(n, dtype=np.int64)
+    for v in prange(n):
+        for x in range(start[v], start[v + 1]):
+            w = upper[order[x]]
+            new = True
+            for y in range(start[v], x):
+                if upper[order[y]] == w:
+                    new = False
+                    break
+            out[v] += new
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _fill_edges(faces, V, start, order, upper, first, ne):  # pragma: no cover - jitted
+    """The edges of each vertex (ids from ``first[v]``, in the order of its half-edges), with
+    their incidences and lengths; each vertex writes only its own edges and half-edges."""
+    nh = 3 * faces.shape[0]
     he_edge = np.full(nh, -1, dtype=np.int64)
-    ends = np.empty((nh, 2), dtype=np.int64)
-    count = np.zeros(nh, dtype=np.int64)
-    forward = np.zeros(nh, dtype=np.int64)
-    he = np.full((nh, 2), -1, dtype=np.int64)
-    length = np.empty(nh)
-    ne = 0
-    for v in range(n_vertices):
-        first_edge = ne
+    ends = np.empty((ne, 2), dtype=np.int64)
+    count = np.zeros(ne, dtype=np.int64)
+    forward = np.zeros(ne, dtype=np.int64)
+    he = np.full((ne, 2), -1, dtype=np.int64)
+    length = np.empty(ne)
+    for v in prange(start.shape[0] - 1):
+        top = first[v]
         for x in range(start[v], start[v + 1]):
             h = order[x]
             w = upper[h]
             e = -1
-            for k in range(first_edge, ne):
+            for k in range(first[v], top):
                 if ends[k, 1] == w:
                     e = k
                     break
             if e < 0:
-                e = ne
-                ne += 1
+                e = top
+                top += 1
                 ends[e, 0] = v
                 ends[e, 1] = w
                 d0 = V[v, 0] - V[w, 0]
@@ -106,15 +122,23 @@ def _edge_table(faces, V):
             count[e] += 1
             if faces[h // 3, h % 3] == v:
                 forward[e] += 1
-    return (
-        he_edge,
-        ends[:ne].copy(),
-        count[:ne].copy(),
-        forward[:ne].copy(),
-        he[:ne].copy(),
-        length[:ne].copy(),
-        loops,
-    )
+    return he_edge, ends, count, forward, he, length
+
+
+def _edge_table(faces: np.ndarray, V: np.ndarray) -> tuple:
+    """Group the 3m half-edges into undirected edges (O(m), parallel over vertices).
+
+    Half-edges are bucketed by their lower vertex, then matched by the other vertex within
+    the (small) bucket. Edge ids follow the lower vertex, then the first half-edge of each:
+    deterministic, whatever the number of threads.
+    """
+    lower, upper, loops = _half_edges(faces)
+    start, order = bucket_by_vertex(lower, V.shape[0])
+    per_vertex = _edges_per_vertex(start, order, upper)
+    first = np.zeros(len(per_vertex) + 1, dtype=np.int64)
+    np.cumsum(per_vertex, out=first[1:])
+    tables = _fill_edges(faces, V, start, order, upper, first, int(first[-1]))
+    return (*tables, int(loops))
 
 
 def edge_topology(faces: np.ndarray, vertices: np.ndarray) -> Topology:
