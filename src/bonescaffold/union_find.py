@@ -9,7 +9,7 @@ from __future__ import annotations
 from numba import njit
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def find(parent, x):  # pragma: no cover - jitted
     """Root of ``x`` (path halving: every other node on the way points to its grandparent)."""
     while parent[x] != x:
@@ -18,7 +18,7 @@ def find(parent, x):  # pragma: no cover - jitted
     return x
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def union(parent, a, b):  # pragma: no cover - jitted
     """Join the sets of ``a`` and ``b``; the smaller root becomes the root of both."""
     ra = find(parent, a)

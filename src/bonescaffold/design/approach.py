@@ -61,7 +61,7 @@ def shadow(bone: LevelSet, direction: np.ndarray, box) -> LevelSet:
     return sweep(bone, direction, box=box)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _reach_rows(env, sa, sb, mask, rows):  # pragma: no cover - jitted
     """Per i: inside counts of env − sa and env − sb, and the j, k bounds of their union, in
     ``rows[i] = (count_a, count_b, j_lo, j_hi, k_lo, k_hi)`` (j_hi = -1 where empty); the
@@ -94,7 +94,7 @@ def _reach_rows(env, sa, sb, mask, rows):  # pragma: no cover - jitted
         rows[i, 5] = kh
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _kept_rows(mask, small, rows):  # pragma: no cover - jitted
     """rows[i, 2:6] = the j, k bounds of ``mask & ~small`` (j_hi = -1 where empty)."""
     nx, ny, nz = mask.shape

@@ -191,7 +191,7 @@ def _section_grid(cyl: Cylinder, voxel: float, band: float) -> tuple[np.ndarray,
     return g, g.copy()
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _sample_plane(values, offset, voxel, cval, origin, rot, w, gu, gv, radius, out):
     """``out[i, j]`` = max(trilinear bone value at local (gu[i], gv[j], w), disk distance);
     ``cval`` outside the bone's box. Values are rounded to float32 like the bone's samples."""
@@ -269,7 +269,7 @@ def keep_bone_far(layers: list[Layer], gu: np.ndarray, gv: np.ndarray) -> None:
             la.bone_far = bone_field(la, gu, gv)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _support_jit(px, py, n):  # pragma: no cover - jitted
     out = np.empty(n)
     for m in range(n):
@@ -514,7 +514,7 @@ _BLOCK = 8
 _TILE = 4
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _tile_bounds(fills, tile):  # pragma: no cover - jitted
     """Per layer and tile of ``tile``² bilinear cells: min and max of the pixels they read."""
     nl, nu, nv = fills.shape
@@ -536,7 +536,7 @@ def _tile_bounds(fills, tile):  # pragma: no cover - jitted
     return tmin, tmax
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _layer_below(ws, wc, lo):  # pragma: no cover - jitted
     """The last layer index ≤ wc, at most len(ws) − 2, searched from ``lo``."""
     nl = ws.size
@@ -547,7 +547,7 @@ def _layer_below(ws, wc, lo):  # pragma: no cover - jitted
     return lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh, length, radius, band, lo, full):
     """The envelope at one voxel (world − origin = px, py, pz) and the layer index it used;
     ``full`` False: the caller knows the layer fields are ≤ −band here (only the bound matters)."""
@@ -581,7 +581,7 @@ def _loft_voxel(px, py, pz, rot, ws, fills, u0, v0, gh, length, radius, band, lo
     return min(max(e, -band), band), lo
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _bilinear(fills, layer, iu, iv, au, av):  # pragma: no cover - jitted
     f00 = fills[layer, iu, iv]
     f10 = fills[layer, iu + 1, iv]
@@ -590,7 +590,7 @@ def _bilinear(fills, layer, iu, iv, au, av):  # pragma: no cover - jitted
     return (1 - au) * ((1 - av) * f00 + av * f01) + au * ((1 - av) * f10 + av * f11)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _classify(
     i0,
     i1,
@@ -679,7 +679,7 @@ def _classify(
     return np.nan, True, la
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _loft_codes(
     shape, offset, h, origin, rot, ws, tmin, tmax, u0, v0, gh, length, radius, band
 ):  # pragma: no cover - jitted
@@ -756,7 +756,7 @@ def _loft_codes(
     return codes
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _loft_row(
     values,
     i,
@@ -827,7 +827,7 @@ def _loft_row(
     return lo
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _loft(values, offset, h, origin, rot, ws, fills, u0, v0, gh, length, radius, band, codes):
     """3-D envelope: linear interpolation of the layer fields along the axis, capped, ∩ cylinder.
 

@@ -189,7 +189,7 @@ def _changed_box(a: LevelSet, b: LevelSet) -> Box | None:
     )
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _diff_rows(av, ao, bv, bo, shape, aband, bband):  # pragma: no cover - jitted
     """Per x index of the union box: (j_lo, j_hi, k_lo, k_hi) of the samples where the two
     grids differ (j_hi = -1 where none)."""

@@ -328,7 +328,7 @@ def plate_layer(sup: LevelSet, sites: np.ndarray, tube: LevelSet, t: float) -> n
     return layer
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _layer_start(u, tube, band, S, layer, corners):  # pragma: no cover - jitted
     """layer = min(−u, band) inside the support, band elsewhere; marks the coarse corners of
     every candidate (outside the support, inside the footprint + band); returns their count."""
@@ -355,7 +355,7 @@ def _layer_start(u, tube, band, S, layer, corners):  # pragma: no cover - jitted
     return counts.sum()
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _layer_bounds(u, tube, band, S, d2c, foot, sites, off, h, t, layer):  # pragma: no cover
     """Settle every candidate whose bounds on d (see :func:`plate_layer`) decide it: below
     the face by more than a voxel (value ``max(−u, upper − t)``) or above it by more (band,
@@ -408,14 +408,14 @@ def _layer_bounds(u, tube, band, S, d2c, foot, sites, off, h, t, layer):  # prag
     return need
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _layer_exact(u, need, d, t, band, layer):  # pragma: no cover - jitted
     for q in prange(need.shape[0]):
         i, j, k = need[q, 0], need[q, 1], need[q, 2]
         layer[i, j, k] = max(-u[i, j, k], min(np.float32(d[q] - t), band))
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _in_oriented_box(values, off, h, centre, axes, half, band):  # pragma: no cover - jitted
     """max(values, box) clamped, with ``box`` the exact SDF of the box with orthonormal
     ``axes`` (rows) and ``half``-extents about ``centre``; samples at ``(off + ijk)·h``."""
@@ -553,7 +553,7 @@ def _same_optional(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _meets(a, b):  # pragma: no cover - jitted
     """Some sample inside ``a`` is inside ``b`` or face-adjacent to a sample inside ``b``."""
     nx, ny, nz = a.shape

@@ -572,7 +572,7 @@ def _world_box(patch: _MaskPatch) -> tuple[np.ndarray, np.ndarray]:
     return world.min(axis=0), world.max(axis=0)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _trilinear_g(vol, m, t, scale, out):  # pragma: no cover - jitted
     """out[ijk] = scale · (0.5 − trilinear(vol)(m · ijk + t)), vol taken as 0 beyond its edge.
 

@@ -64,7 +64,7 @@ class TwoBodies:
         return composite.difference(self.envelope, self.shadows[body])
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
     """F0 = max(env, −sh_F, min(side_F, sh_L)), clamped: the first body's side of the plane
     (``side_F = (x − p0)·n``, index coordinates of ``env``) and what L cannot reach, both
@@ -87,7 +87,7 @@ def _first_body(env, sf, sl, p0, n, h, band):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _minus_all(env, a, b, c, margin, band):  # pragma: no cover - jitted
     """max(env, −a, −b, margin − c), clamped: the envelope minus three solids (the last one
     grown by ``margin``). L = env − sh_L − F0 − (blocked + margin); F = env − sh_F − L."""

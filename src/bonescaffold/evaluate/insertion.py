@@ -37,7 +37,7 @@ class InsertionResult:
         }
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _count_inside(points, shift, values, offset, h, threshold):  # pragma: no cover - jitted
     """Number of world points (after adding ``shift``) where the trilinear field < threshold."""
     n = points.shape[0]

@@ -129,7 +129,7 @@ def pore_space(solid: LevelSet, porous: LevelSet, flange_region=None) -> np.ndar
 # connected components -------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label6(member, key, use_key):  # pragma: no cover - jitted
     """Labels 1..n of the 6-connected components of ``member`` (0 elsewhere), and n.
 
@@ -168,7 +168,7 @@ def _label6(member, key, use_key):  # pragma: no cover - jitted
     return labels.reshape(member.shape), n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _open_components(labels, n, solid, porous, pores):  # pragma: no cover - jitted
     """(pore samples in components next to open space outside the solid, closed components
     that hold pore samples) for ``labels`` of the open samples inside the solid."""
@@ -230,7 +230,7 @@ def interconnectivity(
 
 
 # exact Euclidean distance transform -----------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _envelope_1d(f, lo, hi, out, v, z, buf):  # pragma: no cover - jitted
     """Felzenszwalb–Huttenlocher lower envelope on ``f[lo:hi]`` (all finite), in place."""
     n = hi - lo
@@ -260,7 +260,7 @@ def _envelope_1d(f, lo, hi, out, v, z, buf):  # pragma: no cover - jitted
         out[lo + q] = (q - p) * (q - p) + buf[p]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def squared_edt(mask):  # pragma: no cover - jitted
     """Exact squared Euclidean distance transform of a 3-D mask, in lattice samples.
 
@@ -323,7 +323,7 @@ def squared_edt(mask):  # pragma: no cover - jitted
     return g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _line_pass(g, lo, hi, line, res, v, z, buf):  # pragma: no cover - jitted
     """One exact EDT pass along axis 1 of ``g`` (a view), in place, on the lines (p, ·, k)
     whose samples lo[p, k]..hi[p, k] are inside (hi < 0: none)."""
@@ -340,7 +340,7 @@ def _line_pass(g, lo, hi, line, res, v, z, buf):  # pragma: no cover - jitted
                 g[p, q, k] = res[q]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _piece_stats(labels, n, key, sq_edt):  # pragma: no cover - jitted
     """Per label 1..n: sample count, largest squared distance, key (index 0 unused)."""
     counts = np.zeros(n + 1, dtype=np.int64)
@@ -480,7 +480,7 @@ _PLANE_COS = 0.8
 _THICKNESS_PAD = 3
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sift_up(heap, pos, key, i):  # pragma: no cover - jitted
     """Move ``heap[i]`` up the binary min-heap (ordered by ``key[node]``)."""
     node = heap[i]
@@ -496,7 +496,7 @@ def _sift_up(heap, pos, key, i):  # pragma: no cover - jitted
     pos[node] = i
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pop_min(heap, pos, key, n):  # pragma: no cover - jitted
     """Remove and return the root of the heap ``heap[:n]``; the size becomes ``n - 1``."""
     top = heap[0]
@@ -523,7 +523,7 @@ def _pop_min(heap, pos, key, n):  # pragma: no cover - jitted
     return top
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _signed_depth(f, exact, h):  # pragma: no cover - jitted
     """Depth below the surface (mm, negative outside) of every sample of the box ``f``.
 
@@ -630,7 +630,7 @@ def _signed_depth(f, exact, h):  # pragma: no cover - jitted
     return depth.reshape(f.shape)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _medial_thickness(f, depth, dirs, h, band, min_ridge):  # pragma: no cover - jitted
     """Thickness (mm) at the medial samples of the inside of ``f``, in raster order.
 

@@ -11,7 +11,7 @@ from numba import njit
 from ..mesh.core import Mesh
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _raster(px, py, pz, faces, shade, colour_id, width, height, depth, image, palette):
     """Rasterise projected triangles (pixel coords px, py; depth pz, larger = nearer)."""
     for f in range(faces.shape[0]):

@@ -83,19 +83,19 @@ _Scratch = namedtuple("_Scratch", "G P lim q flo fhi ilo ihi up dn fl sc cut2")
 # ---------------------------------------------------------------------------------------------
 # mesh set-up: per-face frames, vertex → faces
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _unit(x0, x1, x2):  # pragma: no cover - jitted
     nn = x0 * x0 + x1 * x1 + x2 * x2
     inv = 1.0 / math.sqrt(nn) if nn > 0.0 else 0.0
     return x0 * inv, x1 * inv, x2 * inv
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _cross(x0, x1, x2, y0, y1, y2):  # pragma: no cover - jitted
     return x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _face_frames(V, F):  # pragma: no cover - jitted
     """Unit normal (nf, 3), outward in-plane edge normals (nf, 3, 3: edge 0 = a→b, 1 = b→c,
     2 = c→a) and the flat flag of every face."""
@@ -124,7 +124,7 @@ def _face_frames(V, F):  # pragma: no cover - jitted
     return N, M, flat
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_slabs(V, F, box_lo, shape, reach, n_slabs):  # pragma: no cover - jitted
     """Cut box axis 0 into ``n_slabs`` slabs of about equal face counts and bin every face
     into the slabs its features can write to (its x range grown by ``reach``; faces whose
@@ -187,7 +187,7 @@ def _face_slabs(V, F, box_lo, shape, reach, n_slabs):  # pragma: no cover - jitt
 # ---------------------------------------------------------------------------------------------
 # scan conversion of one region
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _other_axes(col):  # pragma: no cover - jitted
     if col == 0:
         return 1, 2
@@ -196,7 +196,7 @@ def _other_axes(col):  # pragma: no cover - jitted
     return 0, 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _scan(out, lo, hi, col, nc, kind, buf):  # pragma: no cover - jitted
     """Lower ``d2`` (flat, squared voxels) at the samples of the lattice-index box [lo, hi]
     (inclusive) that satisfy the ``nc`` cuts ``G[r]·(p − P[r]) <= lim[r]`` of ``buf``, column
@@ -307,7 +307,7 @@ def _scan(out, lo, hi, col, nc, kind, buf):  # pragma: no cover - jitted
                     d2[idx] = v32
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _add_cut2(cut2, n0, n1, n2, a, b, c):  # pragma: no cover - jitted
     """File the cut a u + b w <= c by the sign of b: (a, c, 1 / b) into cut2[0] (an upper
     bound of w) or cut2[1] (a lower one), (a, c + slack) into cut2[2] when b is ~0; returns
@@ -322,14 +322,14 @@ def _add_cut2(cut2, n0, n1, n2, a, b, c):  # pragma: no cover - jitted
     return n0, n1, n2 + 1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _bbox_add(lo, hi, x0, x1, x2):  # pragma: no cover - jitted
     lo[0], hi[0] = min(lo[0], x0), max(hi[0], x0)
     lo[1], hi[1] = min(lo[1], x1), max(hi[1], x1)
     lo[2], hi[2] = min(lo[2], x2), max(hi[2], x2)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _argmax_abs(x0, x1, x2):  # pragma: no cover - jitted
     a0, a1, a2 = abs(x0), abs(x1), abs(x2)
     if a0 >= a1 and a0 >= a2:
@@ -337,7 +337,7 @@ def _argmax_abs(x0, x1, x2):  # pragma: no cover - jitted
     return 1 if a1 >= a2 else 2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _index_box(flo, fhi, grow, out, ilo, ihi):  # pragma: no cover - jitted
     """Integer box [ilo, ihi] of the float box [flo − grow, fhi + grow] within the slab box;
     False when empty."""
@@ -352,7 +352,7 @@ def _index_box(flo, fhi, grow, out, ilo, ihi):  # pragma: no cover - jitted
 # ---------------------------------------------------------------------------------------------
 # the three kinds of region
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _face_region(f, mesh, B, L, out, buf):  # pragma: no cover - jitted
     """The prism over face ``f``: plane distance."""
     V, F, N, M, flat = mesh.V, mesh.F, mesh.N, mesh.M, mesh.flat
@@ -381,7 +381,7 @@ def _face_region(f, mesh, B, L, out, buf):  # pragma: no cover - jitted
     _scan(out, ilo, ihi, _argmax_abs(n0, n1, n2), 5, 0, buf)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
     """The wedge of edge ``k`` of face ``f`` (if ``f`` is the first face holding it):
     distance to the segment."""
@@ -483,7 +483,7 @@ def _edge_region(f, k, mesh, B, out, buf):  # pragma: no cover - jitted
     _scan(out, ilo, ihi, col, nc, 1, buf)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _vertex_region(f, c, mesh, B, out, buf):  # pragma: no cover - jitted
     """The polar cone of vertex ``c`` of face ``f`` (if ``f`` is its first face): distance
     to the point."""
@@ -533,7 +533,7 @@ def _vertex_region(f, c, mesh, B, out, buf):  # pragma: no cover - jitted
     _scan(out, ilo, ihi, col, nn, 2, buf)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False)
 def _slab(s, mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf):  # pragma: no cover - jitted
     """Every region of every face binned into slab ``s``, clipped to it. (Compiled without
     reference counting: it allocates nothing, and the count updates of its many array
@@ -551,7 +551,7 @@ def _slab(s, mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf):  # pragma: 
             _vertex_region(f, k, mesh, B, out, buf)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _transform(mesh, bounds, sptr, sfaces, box_lo, shape, B, d2):  # pragma: no cover - jitted
     """All slabs in parallel, each with its own scratch arrays; each first sets its part of
     ``d2`` (uninitialised) to the band² (the slabs are contiguous runs of ``d2``)."""
@@ -570,7 +570,7 @@ def _transform(mesh, bounds, sptr, sfaces, box_lo, shape, B, d2):  # pragma: no 
         _slab(np.int64(s), mesh, bounds, sptr, sfaces, box_lo, shape, B, d2, buf)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _to_mm(d2, bb, h, band):  # pragma: no cover - jitted
     """Squared voxels → mm clamped to the band, in place; samples no region lowered below
     ``bb`` (the band², as initialised) are the band exactly."""

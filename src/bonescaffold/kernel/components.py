@@ -22,7 +22,7 @@ from .levelset import LevelSet
 _UNSEEN, _LARGE, _SMALL, _QUEUED, _FLAT = 0, 1, 2, 3, 4
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def face_neighbour(i, j, k, d):  # pragma: no cover - jitted
     """The ``d``-th (0..5: −x, +x, −y, +y, −z, +z) face neighbour of sample (i, j, k)."""
     if d == 0:
@@ -38,7 +38,7 @@ def face_neighbour(i, j, k, d):  # pragma: no cover - jitted
     return i, j, k + 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def inside_mask(values):  # pragma: no cover - jitted
     """``values < 0`` (a level set's inside), on every thread."""
     out = np.empty(values.shape, dtype=np.bool_)
@@ -49,7 +49,7 @@ def inside_mask(values):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _walk(inside, start, cap, n_min, queue, state, flat, axes):  # pragma: no cover - jitted
     """Breadth-first walk of ``start``'s component over face neighbours ``axes`` (0..5, see
     :func:`face_neighbour`) until it proves large (``cap`` samples seen, or a neighbour known
@@ -88,7 +88,7 @@ def _walk(inside, start, cap, n_min, queue, state, flat, axes):  # pragma: no co
     return not large
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _plane_pass(inside, n_min, lo, hi, state):  # pragma: no cover - jitted
     """The x-planes of the region in parallel: a sample whose component within its own plane
     reaches ``n_min`` samples is in a large 3-D component (large); the others are flat. Each
@@ -132,7 +132,7 @@ def _plane_pass(inside, n_min, lo, hi, state):  # pragma: no cover - jitted
     return seeds
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _small_components(inside, n_min, seeds, state):  # pragma: no cover - jitted
     """The 3-D walk from every seed still flat, in order; returns the small components' count."""
     cap = max(n_min, 1)
@@ -146,7 +146,7 @@ def _small_components(inside, n_min, seeds, state):  # pragma: no cover - jitted
     return n_small
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _is_small(state):  # pragma: no cover - jitted
     out = np.empty(state.shape, dtype=np.bool_)
     for i in prange(state.shape[0]):

@@ -19,7 +19,7 @@ from .levelset import LevelSet, overlap_slices, resize
 _MIN, _MAX, _MAX_NEG = 0, 1, 2
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _combine(out, b, op, band):  # pragma: no cover - jitted
     """out = clamp(op(out, b), ±band) in place: op min, max or max(out, −b); one pass."""
     nx, ny, nz = out.shape

@@ -20,7 +20,7 @@ from numba import njit, prange
 
 
 # distance to closed polylines ----------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _seg_d2(x, y, ax, ay, bx, by):  # pragma: no cover - jitted
     """Squared distance from (x, y) to the segment a–b."""
     dx, dy = bx - ax, by - ay
@@ -33,7 +33,7 @@ def _seg_d2(x, y, ax, ay, bx, by):  # pragma: no cover - jitted
     return ex * ex + ey * ey
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _feature_range(f, x, ax, ay, dx, dy, ln, rdx, rdy, prev, re, eps):  # pragma: no cover
     """v-interval where the row u = x meets the nearest-point region of feature ``f``: for
     f < ns the slab of segment f (foot of the perpendicular on it, within ``re``), else the
@@ -88,7 +88,7 @@ def _feature_range(f, x, ax, ay, dx, dy, ln, rdx, rdy, prev, re, eps):  # pragma
     return lo, hi
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg):  # pragma: no cover - jitted
     """Exact squared distance and nearest segment for every pixel within ``radius`` of a segment.
 
@@ -151,7 +151,7 @@ def _band_pass(gu, gv, ax, ay, bx, by, prev, radius, d2, seg):  # pragma: no cov
                         seg[i, j] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _candidate(x, y, s, bs, best, ax, ay, dx, dy, idd):  # pragma: no cover - jitted
     """The better of (best, bs) and segment ``s`` (−1: none) for the point (x, y)."""
     if s < 0 or s == bs:
@@ -165,7 +165,7 @@ def _candidate(x, y, s, bs, best, ax, ay, dx, dy, idd):  # pragma: no cover - ji
     return best, bs
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _propagate(gu, gv, ax, ay, bx, by, radius, d2, seg):  # pragma: no cover - jitted
     """Far field: each pixel beyond ``radius`` takes the nearest of its neighbours' segments
     (two raster passes of the 8-neighbourhood, exact point–segment distances), so it holds the
@@ -236,7 +236,7 @@ def _propagate(gu, gv, ax, ay, bx, by, radius, d2, seg):  # pragma: no cover - j
                         seg[i, j] = s
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _signed_sqrt(gu, gv, ax, ay, bx, by, d2):  # pragma: no cover - jitted
     """d2 → ±√d2 in place, negative inside by the crossing-number (even-odd) rule: per row
     u = gu[i] the crossings of the segments, sorted; a pixel is inside when an odd number of
@@ -261,7 +261,7 @@ def _signed_sqrt(gu, gv, ax, ay, bx, by, d2):  # pragma: no cover - jitted
             d2[i, j] = -r if (k & 1) == 1 else r
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simplify(ax, ay, prev, tol):  # pragma: no cover - jitted
     """Greedy simplification of closed rings (segment k runs from vertex k to the vertex that
     segment k + 1 starts at; ``prev`` gives the ring structure): each kept chord has every
@@ -312,7 +312,7 @@ def _simplify(ax, ay, prev, tol):  # pragma: no cover - jitted
     return sax, say, sbx, sby, cover
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _far_field(gu, gv, ax, ay, prev, radius, d2, seg):  # pragma: no cover - jitted
     """Fill the pixels beyond ``radius`` by propagation (:func:`_propagate`) over the curve
     simplified to within 0.05 pixel (the far field needs no more, and short segments make the
@@ -481,7 +481,7 @@ def trace_contours(field2d: np.ndarray, gu: np.ndarray, gv: np.ndarray) -> list[
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _trace_loops(f):  # pragma: no cover - jitted
     """Marching squares at level 0: the closed curves as (points in index coordinates,
     CSR starts), in the order their first crossing is met scanning the edges.

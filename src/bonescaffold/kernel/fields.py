@@ -232,7 +232,7 @@ def capsules(
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _rasterise_capsules(values, offset, h, band, seg, radii):  # pragma: no cover - jitted
     nx, ny, nz = values.shape
     n = seg.shape[0]

@@ -23,7 +23,7 @@ def _grown_box(ls: LevelSet, grow_mm: float) -> tuple[np.ndarray, tuple[int, int
     return ls.offset - pad, tuple(int(s + 2 * pad) for s in ls.shape)  # type: ignore[return-value]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _signed_offset(d2, bb, shape, h, band, src, off, shift, clamp):  # pragma: no cover - jitted
     """In place: squared distances in voxels² (flat, box ``shape``) → mm, clamped to ``band``
     (exactly ``band`` where the value is ``bb``, the band² band_distance leaves where nothing

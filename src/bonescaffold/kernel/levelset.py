@@ -29,7 +29,7 @@ DEFAULT_BAND_VOXELS = 3.0
 MAX_GRID_SHARE_OF_RAM = 0.25
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def index_bounds_below(values, level):  # pragma: no cover - jitted
     """(lo, hi) array indices (inclusive) of the samples < ``level``; hi[0] = -1 if none.
 
@@ -251,14 +251,14 @@ def overlap_slices(
 _PARALLEL_FILL = 2_000_000
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _fill(out, value):  # pragma: no cover - jitted
     """out[...] = value, the x-planes in parallel (``np.full`` fills on one thread)."""
     for i in prange(out.shape[0]):
         out[i] = value
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _resized(src, off, out, background):  # pragma: no cover - jitted
     """out[i, j, k] = src[(i, j, k) + off] where that is in src, else background; every
     sample written once, the x-planes in parallel (a fill then a copy would write twice,

@@ -12,7 +12,7 @@ from numba import njit, prange
 from .levelset import LevelSet
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _heaviside_sum(values, eps):  # pragma: no cover - jitted
     nx = values.shape[0]
     partial = np.zeros(nx)

@@ -139,7 +139,7 @@ def _merge_duplicate_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _orient_components(m, adj_ptr, adj_face, adj_flip, areas):  # pragma: no cover - jitted
     """Breadth-first flips making each edge-connected patch consistently oriented.
 
@@ -261,7 +261,7 @@ def _slabs(
 # ---------------------------------------------------------------------------------------------
 # jitted kernels
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always", fastmath=_CONTRACT)
+@njit(cache=True, nogil=True, inline="always", fastmath=_CONTRACT)
 def _seg2(wx, wy, wz, dx, dy, dz, inv_dd):  # pragma: no cover - jitted
     """Squared distance from w (relative to the segment start) to the segment [0, d]."""
     t = min(max((wx * dx + wy * dy + wz * dz) * inv_dd, 0.0), 1.0)
@@ -269,7 +269,7 @@ def _seg2(wx, wy, wz, dx, dy, dz, inv_dd):  # pragma: no cover - jitted
     return ex * ex + ey * ey + ez * ez
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _unit_cross(x0, x1, x2, y0, y1, y2):  # pragma: no cover - jitted
     """Unit vector x × y (zero if they are parallel)."""
     c0, c1, c2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
@@ -278,7 +278,7 @@ def _unit_cross(x0, x1, x2, y0, y1, y2):  # pragma: no cover - jitted
     return c0 * inv, c1 * inv, c2 * inv
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _clip(t0, t1, f, m, inv_m, lim):  # pragma: no cover - jitted
     """Intersect [t0, t1] with {t : f + m t <= lim} (``inv_m = 1 / m``, any value if m = 0)."""
     if m > 0.0:
@@ -290,12 +290,12 @@ def _clip(t0, t1, f, m, inv_m, lim):  # pragma: no cover - jitted
     return t0, t1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _inv_or_zero(x):  # pragma: no cover - jitted
     return 1.0 / x if x > 0.0 else 0.0
 
 
-@njit(cache=True, fastmath=_CONTRACT)
+@njit(cache=True, nogil=True, fastmath=_CONTRACT)
 def _distance_triangle(
     d2, ax, ay, az, bx, by, bz, cx, cy, cz, lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, n2, b,
     o0, o1, klo, khi,
@@ -400,7 +400,7 @@ def _distance_triangle(
                 col[kk] = min(col[kk], q)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _edge(id0, u0, v0, id1, u1, v1, s):  # pragma: no cover - jitted
     """Edge-function set-up of the directed edge 0 -> 1 of a triangle of orientation ``s``.
 
@@ -418,7 +418,7 @@ def _edge(id0, u0, v0, id1, u1, v1, s):  # pragma: no cover - jitted
     return pu, pv, eu, ev, sg, own
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crossings_triangle(
     wind, over, u0, v0, a0, u1, v1, a1, u2, v2, a2, id0, id1, id2,
     ulo, uhi, vlo, vhi, klo, khi, uo, vo, ao, an, su, sv, sa, ou, ov,
@@ -477,7 +477,7 @@ def _crossings_triangle(
             wind[idx] += delta
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _rasterise(
     V, F, bounds, ptr, tris, frame, lo, shape, b, dist, wind, over_x, over_y, over_z, with_sign
 ):  # pragma: no cover - jitted
@@ -523,7 +523,7 @@ def _rasterise(
                                     l0, l1, l2, n2, s0, s1, s2, n1, 1)  # fmt: skip
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _sum_along_x(wx):  # pragma: no cover - jitted
     """Cumulative sum along axis 0, in place (int8 wraps: only "zero or not" is used)."""
     nx, ny, nz = wx.shape
@@ -535,7 +535,7 @@ def _sum_along_x(wx):  # pragma: no cover - jitted
                 wx[i, j, k] = acc[k]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _count_weak_far(weak, values, band):  # pragma: no cover - jitted
     """Number of samples with a weak vote (``weak`` != 0) and |value| >= band."""
     nx, ny, nz = values.shape
@@ -549,7 +549,7 @@ def _count_weak_far(weak, values, band):  # pragma: no cover - jitted
     return count.sum()
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _finish(dist, wx, wy, wz, over_x, over_y, over_z, bb, h, band, with_sign):  # pragma: no cover
     """Squared distance in voxels → mm, clamped to the band (exactly the band where no
     triangle lowered it below ``bb``, the band² it was initialised to), signed by the vote of

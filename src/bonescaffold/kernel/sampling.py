@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit, prange
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def trilinear(values, off, h, outside, x, y, z):  # pragma: no cover - jitted
     """Trilinear value of ``values`` (samples at ``(off + ijk) * h``) at world (x, y, z), mm;
     ``outside`` beyond the box (points on its last sample planes are inside)."""
@@ -35,7 +35,7 @@ def trilinear(values, off, h, outside, x, y, z):  # pragma: no cover - jitted
     return c0 * (1 - fw) + c1 * fw
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _trilinear_many(values, off, h, outside, pts):  # pragma: no cover - jitted
     out = np.empty(pts.shape[0])
     for q in prange(pts.shape[0]):

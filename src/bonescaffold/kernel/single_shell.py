@@ -42,7 +42,7 @@ class ShellFix(NamedTuple):
     void_samples: int
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _run_counts(values, inside):  # pragma: no cover - jitted
     """Runs of samples with ``(value < 0) == inside`` per row (i, j), row-major."""
     nx, ny, nz = values.shape
@@ -60,7 +60,7 @@ def _run_counts(values, inside):  # pragma: no cover - jitted
     return counts
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _runs(values, inside, ptr, starts, ends):  # pragma: no cover - jitted
     """Fill [start, end) of every run, rows in order (``ptr``: first run of each row)."""
     nx, ny, nz = values.shape
@@ -80,7 +80,7 @@ def _runs(values, inside, ptr, starts, ends):  # pragma: no cover - jitted
                 ends[q] = nz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _join_rows(parent, ptr, starts, ends, a, b):  # pragma: no cover - jitted
     """Union the overlapping runs of rows ``a`` and ``b`` (two sorted run lists)."""
     p, pe = ptr[a], ptr[a + 1]
@@ -94,7 +94,7 @@ def _join_rows(parent, ptr, starts, ends, a, b):  # pragma: no cover - jitted
             q += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _label(ptr, starts, ends, nx, ny):  # pragma: no cover - jitted
     """Root (smallest run index of its component) of every run."""
     n = starts.shape[0]
@@ -111,7 +111,7 @@ def _label(ptr, starts, ends, nx, ny):  # pragma: no cover - jitted
     return parent
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _row_of_runs(ptr, n):  # pragma: no cover - jitted
     row = np.empty(n, dtype=np.int64)
     for r in range(ptr.shape[0] - 1):
@@ -120,7 +120,7 @@ def _row_of_runs(ptr, n):  # pragma: no cover - jitted
     return row
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _flip(values, row, starts, ends, flip, ny, value, idx, former, at):  # pragma: no cover
     """Set the samples of the runs with ``flip[run]`` to ``value``, recording them from ``at``."""
     q = at

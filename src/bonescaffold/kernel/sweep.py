@@ -35,7 +35,7 @@ from ..errors import ParameterError
 from .levelset import LevelSet
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _segment_min(f2, f1, f0, c, s, far):  # pragma: no cover - jitted
     """Least value of f on the segment between samples f1 and f0 (``s`` mm apart).
 
@@ -60,7 +60,7 @@ def _segment_min(f2, f1, f0, c, s, far):  # pragma: no cover - jitted
     return m
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _slice_sample(src, kb, x, y, rect, far):  # pragma: no cover - jitted
     """Bilinear sample of ``src[:, :, kb]`` at fractional (x, y); ``far`` off the grid and
     outside the slice's rectangle of near values ``rect[kb]``."""
@@ -88,7 +88,7 @@ def _slice_sample(src, kb, x, y, rect, far):  # pragma: no cover - jitted
     return acc
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _near_rects(src, far, u0, nu, v0, nv, a, b):  # pragma: no cover - jitted
     """Per slice k of ``src`` (axis 2): [i_lo, i_hi, j_lo, j_hi] of the values below ``far``
     within the footprint of the lines (u + a·k, v + b·k), u in [u0, u0 + nu), v likewise:
@@ -115,7 +115,7 @@ def _near_rects(src, far, u0, nu, v0, nv, a, b):  # pragma: no cover - jitted
     return rect
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _active_lines(rect, kb, step, a, u0, nu, lo_col, hi_col):  # pragma: no cover - jitted
     """[first, last] line index along one lateral axis whose sample at slice kb − step, kb or
     kb + step falls near ``rect``'s columns ``lo_col``/``hi_col`` (axis offset a per slice);
@@ -131,7 +131,7 @@ def _active_lines(rect, kb, step, a, u0, nu, lo_col, hi_col):  # pragma: no cove
     return max(int(np.floor(lo)) - u0, 0), min(int(np.ceil(hi)) - u0, nu - 1)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _march(
     src, rect, out, o0, o1, o2, a, b, step, u0, v0, nu, nv, k_first, k_last, s, far
 ):  # pragma: no cover - jitted

@@ -14,7 +14,7 @@ from numba import njit
 __all__ = ["bucket_by_vertex", "vertex_faces", "vertex_ring"]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bucket_by_vertex(keyvert, n_vertices):
     """Stable counting sort of items by a vertex id (-1 = skip): (start (n+1,), order).
 
@@ -48,7 +48,7 @@ def bucket_by_vertex(keyvert, n_vertices):
     return start, order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def vertex_faces(F, nv):  # pragma: no cover - jitted
     """CSR (ptr, faces) of the faces at every vertex, each list in increasing face order.
 
@@ -82,7 +82,7 @@ def vertex_faces(F, nv):  # pragma: no cover - jitted
     return ptr, out
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def vertex_ring(x, faces, nfaces, F, out):
     """Distinct vertices other than x of the given faces, in first-seen order (at most as
     many as ``out`` holds).

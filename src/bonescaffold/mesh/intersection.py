@@ -61,7 +61,7 @@ _CELL_FACTOR = 2.0
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_axis(V, p, q, r, ws):
     """A projection axis in which triangle pqr keeps a certified nonzero orientation.
 
@@ -85,7 +85,7 @@ def _plane_axis(V, p, q, r, ws):
     return -1, 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _on_segment2(V, a, b, x, k):
     """x (known collinear with a, b in projection k) lies within the segment's bounding box."""
     for ax in ((k + 1) % 3, (k + 2) % 3):
@@ -96,7 +96,7 @@ def _on_segment2(V, a, b, x, k):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _seg_seg2(V, a, b, c, d, k, ws):
     """Closed segments ab and cd intersect in projection k: 1, 0 or AMBIG."""
     o1 = o2d(V, a, b, c, k, ws)
@@ -122,7 +122,7 @@ def _seg_seg2(V, a, b, c, d, k, ws):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _point_in_tri2(V, x, p, q, r, k, o, ws):
     """x lies in closed triangle pqr (orientation ``o`` != 0 in projection k): 1, 0, AMBIG."""
     amb = False
@@ -134,7 +134,7 @@ def _point_in_tri2(V, x, p, q, r, k, o, ws):
     return AMBIG if amb else 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _seg_tri2(V, a, b, p, q, r, k, o, ws):
     """Coplanar closed segment ab meets closed triangle pqr (projection k, orientation o)."""
     amb = False
@@ -152,7 +152,7 @@ def _seg_tri2(V, a, b, p, q, r, k, o, ws):
     return AMBIG if amb else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _seg_tri3(V, a, b, p, q, r, sa, sb, ws):
     """Closed segment ab meets closed non-degenerate triangle pqr: 1, 0 or AMBIG.
 
@@ -180,7 +180,7 @@ def _seg_tri3(V, a, b, p, q, r, sa, sb, ws):
     return 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tri_tri_disjoint_vertices(V, p1, q1, r1, p2, q2, r2, ws):
     """Closed non-degenerate triangles with no common vertex intersect: 1, 0 or AMBIG."""
     a1 = o3d(V, p2, q2, r2, p1, ws)
@@ -237,7 +237,7 @@ def _tri_tri_disjoint_vertices(V, p1, q1, r1, p2, q2, r2, ws):
     return AMBIG if amb else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tri_tri_shared_vertex(V, p, a, b, c, d, ws):
     """Triangles pab and pcd (non-degenerate) meet somewhere other than p.
 
@@ -260,7 +260,7 @@ def _tri_tri_shared_vertex(V, p, a, b, c, d, ws):
     return AMBIG if (r1 == AMBIG or r2 == AMBIG) else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tri_tri_shared_edge(V, p, q, a, b, ws):
     """Triangles pqa and pqb (non-degenerate) overlap beyond edge pq: only a coplanar fold."""
     s = o3d(V, p, q, a, b, ws)
@@ -276,7 +276,7 @@ def _tri_tri_shared_edge(V, p, q, a, b, ws):
     return 1 if sa * sb > 0 else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _enters(V, s, w, c, d, ws):
     """Segment s->w (w != s) enters non-degenerate triangle (s, c, d) beyond its vertex s.
 
@@ -295,7 +295,7 @@ def _enters(V, s, w, c, d, ws):
     return 1 if (s1 == ot or s1 == 0) and (s2 == ot or s2 == 0) else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _segment_vs_face(V, x, y, z, p, q, r, ws):
     """Zero-area face xyz (a segment or a point) meets non-degenerate pqr beyond shared vertices.
 
@@ -341,7 +341,7 @@ def _segment_vs_face(V, x, y, z, p, q, r, ws):
     return AMBIG if amb else 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pair_test(V, F, flagged, i, j, ws):
     """Faces i and j intersect (beyond what they share): 1, 0 or AMBIG (decide exactly).
 
@@ -391,7 +391,7 @@ def pair_test(V, F, flagged, i, j, ws):
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_boxes(V, F):
     """Per face: bounding box corners lo, hi (m, 3) and largest extent (m,), mm."""
     m = F.shape[0]
@@ -411,13 +411,13 @@ def _face_boxes(V, F):
     return lo, hi, ext
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cell(x, origin, inv_cell):
     # Monotone in x, so the cell of any point of a box lies within the box's cell range.
     return np.int64(math.floor((x - origin) * inv_cell))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grid_entries(lo, hi, lev, level, origin, inv_cell, dims):
     """Entries (cell key, face) for every face of level <= ``level``, in face order."""
     m = lo.shape[0]
@@ -457,7 +457,7 @@ def _grid_entries(lo, hi, lev, level, origin, inv_cell, dims):
     return keys, tris
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bucket_sort(keys, tris, bits):
     """Stable counting sort of entries into 2**bits hash buckets (Fibonacci hashing)."""
     nb = 1 << bits
@@ -483,7 +483,7 @@ def _bucket_sort(keys, tris, bits):
     return start, skeys, stris
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scan_bucket(b, geo, cells, grid, ws, out, w):
     """Test every candidate pair of bucket ``b`` that belongs to it, once.
 
@@ -540,7 +540,7 @@ def _scan_bucket(b, geo, cells, grid, ws, out, w):
     return found, tested
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _scan_all(geo, cells, grid, exact):
     """Pass 1: per-bucket numbers of found pairs (no storage); chunks share a workspace."""
     nb = grid[0].shape[0] - 1
@@ -555,7 +555,7 @@ def _scan_all(geo, cells, grid, exact):
     return found, tested
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scan_selected(geo, cells, grid, exact, sel, offs):
     """Pass 2 (serial: few buckets): re-scan the buckets with found pairs, writing them."""
     out = np.empty((offs[-1], 3), dtype=np.int64)
@@ -565,7 +565,7 @@ def _scan_selected(geo, cells, grid, exact, sel, offs):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _all_pairs_codes(V, F, flagged, exact):
     """O(m^2) reference: (p, 3) rows (i, j, code) of every pair testing 1 or AMBIG."""
     m = F.shape[0]

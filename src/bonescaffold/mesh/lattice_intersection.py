@@ -49,7 +49,7 @@ from .predicates import WS_SIZE
 __all__ = ["lattice_intersecting_pairs"]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _plane(n, h, f32):  # pragma: no cover - jitted
     """Lattice plane ``n`` (mm) as the mesher computes it, float32-rounded when ``f32``."""
     x = np.float64(n) * h
@@ -58,7 +58,7 @@ def _plane(n, h, f32):  # pragma: no cover - jitted
     return x
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _classify(V, h, f32):  # pragma: no cover - jitted
     """Per vertex and axis: the plane at or below the coordinate, whether it is on it; and the
     number of axes on a plane (0: in a cell, 2: in a lattice edge, else not a lattice mesh)."""
@@ -83,7 +83,7 @@ def _classify(V, h, f32):  # pragma: no cover - jitted
     return base, on, kind
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _cells(F, base, on):  # pragma: no cover - jitted
     """Per face the one cell whose closed box holds its three vertices (and False where there
     is none, or where all three lie in one plane)."""
@@ -105,7 +105,7 @@ def _cells(F, base, on):  # pragma: no cover - jitted
     return cell, ok
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _keys(idx, lo, dims, extra, sel):  # pragma: no cover - jitted
     """Row-major int64 keys of integer triples ``idx`` (shifted by ``lo`` in a box of
     ``dims``), times ``extra`` plus ``sel`` (an axis number or 0)."""
@@ -118,7 +118,7 @@ def _keys(idx, lo, dims, extra, sel):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _scan_cells(V, F, flagged, order, starts, write, out, offs):  # pragma: no cover - jitted
     """Test every pair of faces of each cell (``order[starts[g]:starts[g + 1]]``, ascending).
     Counting pass (``write`` False): found pairs per cell; writing pass: rows (i, j, code)."""
@@ -144,7 +144,7 @@ def _scan_cells(V, F, flagged, order, starts, write, out, offs):  # pragma: no c
     return found
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _opposite_segments(F, base, on, cell, lo, dims):  # pragma: no cover - jitted
     """Keys of the cell faces holding a mesh edge that joins two opposite sides of the face:
     ``k02`` for edges between its two sides normal to its second axis, ``k13`` for those
@@ -177,12 +177,12 @@ def _opposite_segments(F, base, on, cell, lo, dims):  # pragma: no cover - jitte
     return k02, k13
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _hash_slot(key, mask):  # pragma: no cover - jitted
     return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(20)) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _table(keys):  # pragma: no cover - jitted
     """Open-addressing set of the keys >= 0, and whether one of them came twice."""
     n = keys.shape[0]
@@ -205,7 +205,7 @@ def _table(keys):  # pragma: no cover - jitted
     return table, twice
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _any_member(table, keys):  # pragma: no cover - jitted
     """Whether a key >= 0 of ``keys`` is in the :func:`_table` ``table``."""
     mask = table.shape[0] - 1

@@ -57,7 +57,7 @@ _SPLITTER = 134217729.0  # 2**27 + 1
 WS_SIZE = 384
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _two_sum(a, b):
     x = a + b
     bv = x - a
@@ -65,7 +65,7 @@ def _two_sum(a, b):
     return x, (a - av) + (b - bv)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _two_product(a, b):
     x = a * b
     c = _SPLITTER * a
@@ -80,7 +80,7 @@ def _two_product(a, b):
     return x, alo * blo - err
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _diff2(x, y, out, at):
     """out[at:at+2] = the exact x - y as a two-component expansion (tail, head)."""
     s = x - y
@@ -90,7 +90,7 @@ def _diff2(x, y, out, at):
     out[at + 1] = s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(h, hlen, b):
     """In place: h (length hlen) += b; returns the new length (zero components dropped)."""
     q = b
@@ -106,14 +106,14 @@ def _grow(h, hlen, b):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _add_into(h, hlen, f, flen):
     for j in range(flen):
         hlen = _grow(h, hlen, f[j])
     return hlen
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scale(e, elen, b, h):
     """h = e * b exactly; returns the length."""
     q, t = _two_product(e[0], b)
@@ -138,7 +138,7 @@ def _scale(e, elen, b, h):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mul(e, elen, f, flen, out, tmp):
     """out = e * f exactly; ``tmp`` holds 2*elen slots; returns the length."""
     n = 0
@@ -148,14 +148,14 @@ def _mul(e, elen, f, flen, out, tmp):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _copy(src, n, dst):
     for i in range(n):
         dst[i] = src[i]
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _minor(x1, y1, x2, y2, out, q, tmp):
     """out (16 slots) = x1*y1 - x2*y2 for two-component expansions; q: 8, tmp: 4 slots."""
     n = _mul(x1, 2, y1, 2, out, tmp)
@@ -165,7 +165,7 @@ def _minor(x1, y1, x2, y2, out, q, tmp):
     return _add_into(out, n, q, m)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _exact_o3d(V, a, b, c, d, ws):
     """Exact sign of det[a-d; b-d; c-d]."""
     for k in range(3):
@@ -190,7 +190,7 @@ def _exact_o3d(V, a, b, c, d, ws):
     return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _exact_o3d_doubles(ws):
     """Exact orient3d sign when the 9 differences (heads at ws[1::2][:9]) are exact doubles."""
     mnr, term, det = ws[18:22], ws[22:30], ws[30:54]
@@ -209,7 +209,7 @@ def _exact_o3d_doubles(ws):
     return 1 if top > 0.0 else (-1 if top < 0.0 else 0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _exact_o2d(V, a, b, c, i, j, ws):
     """Exact sign of (a_i - c_i)(b_j - c_j) - (a_j - c_j)(b_i - c_i)."""
     _diff2(V[a, i], V[c, i], ws, 0)
@@ -227,7 +227,7 @@ def _exact_o2d(V, a, b, c, i, j, ws):
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def o3d(V, a, b, c, d, ws):
     """Exact sign of det[a-d; b-d; c-d] (+1: d below the plane of counter-clockwise a, b, c).
 
@@ -280,7 +280,7 @@ def o3d(V, a, b, c, d, ws):
     return _exact_o3d(V, a, b, c, d, ws)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def o2d(V, a, b, c, k, ws):
     """Exact sign of the orientation of a, b, c projected along axis ``k`` (as o3d).
 
@@ -342,7 +342,7 @@ def coords_safe(V: np.ndarray) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _face_degeneracy(V, F, exact):
     """(m,) uint8: 0 non-degenerate, 1 exactly zero area, 2 undecided (only if not ``exact``).
     Parallel over chunks of faces, each with its own workspace."""
@@ -356,7 +356,7 @@ def _face_degeneracy(V, F, exact):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_code(V, F, f, ws):
     amb = False
     for k in range(3):

@@ -52,7 +52,7 @@ class Topology:
     self_loops: int
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _half_edges(faces):  # pragma: no cover - jitted
     """Per half-edge its lower vertex (-1 for a loop) and its upper one; the number of loops."""
     m = faces.shape[0]
@@ -69,7 +69,7 @@ def _half_edges(faces):  # pragma: no cover - jitted
     return lower, upper, loops
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _edges_per_vertex(start, order, upper):  # pragma: no cover - jitted
     """Distinct upper vertices among each vertex's half-edges: its number of edges."""
     n = start.shape[0] - 1
@@ -86,7 +86,7 @@ def _edges_per_vertex(start, order, upper):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _fill_edges(faces, V, start, order, upper, first, ne):  # pragma: no cover - jitted
     """The edges of each vertex (ids from ``first[v]``, in the order of its half-edges), with
     their incidences and lengths; each vertex writes only its own edges and half-edges."""
@@ -165,7 +165,7 @@ def edge_topology(faces: np.ndarray, vertices: np.ndarray) -> Topology:
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fan_roots(faces: np.ndarray, edge_count: np.ndarray, edge_he: np.ndarray) -> np.ndarray:
     """Union corners (3f+i) around each vertex across every edge with exactly two faces.
 
@@ -217,7 +217,7 @@ def vertex_fans(faces: np.ndarray, topo: Topology, n_vertices: int) -> np.ndarra
     return np.bincount(faces.ravel()[roots], minlength=n_vertices)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vertex_components(faces: np.ndarray, n_vertices: int) -> int:
     parent = np.arange(n_vertices)
     used = np.zeros(n_vertices, dtype=np.bool_)
@@ -232,7 +232,7 @@ def _vertex_components(faces: np.ndarray, n_vertices: int) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_components(n_faces: int, edge_count: np.ndarray, edge_he: np.ndarray) -> int:
     parent = np.arange(n_faces)
     for e in range(edge_count.shape[0]):
@@ -309,7 +309,7 @@ def short_edge_faces(
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _duplicate_count(faces, n_vertices):
     m = faces.shape[0]
     srt = np.empty((m, 3), dtype=np.int64)

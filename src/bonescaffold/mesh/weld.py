@@ -24,7 +24,7 @@ __all__ = ["weld_corners", "weld_vertices"]
 _NAN_KEY = np.uint64(0x7FF8000000000000)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact unique rows of an (n, 3) uint64 array by open addressing.
 

@@ -113,7 +113,7 @@ def fill_closed_pores(values: np.ndarray, solid: LevelSet, floor: float) -> None
     _fill_enclosed(values, solid.values, np.float32(floor))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fill_enclosed(values, solid, floor):  # pragma: no cover - jitted
     """Flood the pore samples from those on the box border or next to the solid's outside;
     make inside (-max(value, floor)) every pore sample the flood does not reach."""

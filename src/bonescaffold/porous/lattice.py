@@ -219,7 +219,7 @@ def _tile(cell: str, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 # sampling the solid (Numba)
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grad(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     e = 0.5 * h
     f = values
@@ -229,7 +229,7 @@ def _grad(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     return gx, gy, gz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _mark_cells(values, off, h, origin, rot, inv_a, cmin, marks):  # pragma: no cover - jitted
     """marks[c - cmin] = True for every cell c holding an inside sample."""
     nx, ny, nz = values.shape
@@ -250,7 +250,7 @@ def _mark_cells(values, off, h, origin, rot, inv_a, cmin, marks):  # pragma: no 
                     ] = True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sample_struts(values, off, h, band, p0, p1, start, count, out):  # pragma: no cover
     """out[start[s] + q] = f at the q-th of count[s] evenly spaced points on strut s."""
     for s in range(p0.shape[0]):
@@ -263,7 +263,7 @@ def _sample_struts(values, off, h, band, p0, p1, start, count, out):  # pragma: 
             out[start[s] + q] = trilinear(values, off, h, band, x, y, z)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _newton(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     """Newton steps to the zero level from a point within the band."""
     for _ in range(8):
@@ -280,7 +280,7 @@ def _newton(values, off, h, band, x, y, z):  # pragma: no cover - jitted
     return x, y, z
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _project(values, off, h, band, pts, c_origin, hc, nearest, out, normals):  # pragma: no cover
     """Closest points on the zero level (out) and unit outward normals there, per point.
 
@@ -574,7 +574,7 @@ def _route_inside(solid, surf, moved, piece, steady, r, far):
     return moved, piece, same & (steady | ~failed)[parent]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _inset(values, off, h, band, surf, normal, r, out):  # pragma: no cover - jitted
     """out = surf - min(r, t / 2) * normal, t the thickness of the solid along -normal (found
     by marching in half-voxel steps up to 2 r)."""
@@ -601,7 +601,7 @@ def _inset(values, off, h, band, surf, normal, r, out):  # pragma: no cover - ji
         out[n, 2] = z - depth * gz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _chords_inside(values, off, h, band, pts, same, out):  # pragma: no cover - jitted
     """out[i] = the chord pts[i] -> pts[i + 1] is inside (f < 0) at half-voxel samples."""
     for i in range(same.shape[0]):
@@ -621,7 +621,7 @@ def _chords_inside(values, off, h, band, pts, same, out):  # pragma: no cover - 
         out[i] = ok
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _simplify_chains(pts, link, tol, max_len, out, first):  # pragma: no cover - jitted
     """Greedy polyline simplification of the linked runs of ``pts``: a segment from point i
     grows while the points it skips stay within ``tol`` of it and it is at most ``max_len[i]``

@@ -31,7 +31,7 @@ from ..errors import ParameterError
 from ..kernel.levelset import DTYPE, LevelSet
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _open_near_surface(values, solid, depth_c, reach, zone, h, band, out):  # pragma: no cover
     """out = max(values, dist(centre) - reach) where values < 0 and solid > -zone (mm)."""
     nx, ny, nz = values.shape

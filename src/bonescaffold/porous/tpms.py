@@ -132,7 +132,7 @@ _BRIDGE_MAX_CELLS = 1.0
 # ------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _tpms(kind, x, y, z):  # pragma: no cover - jitted
     """f and its gradient at the phase point (x, y, z) (radians)."""
     sx, cx = np.sin(x), np.cos(x)
@@ -188,7 +188,7 @@ def tpms_value(kind: str, x, y, z) -> np.ndarray:
     return _values(k, _LEVELS[k], pts.reshape(-1, 3)).reshape(pts.shape[:-1])
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _values(kind, level, pts):  # pragma: no cover - jitted
     out = np.empty(pts.shape[0])
     for q in prange(pts.shape[0]):
@@ -196,7 +196,7 @@ def _values(kind, level, pts):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _closest_on_surface(kind, level, px, py, pz, cx, cy, cz, n_iter):  # pragma: no cover
     """Closest point of {f = level} to p, iterated from the surface point c (phase units).
 
@@ -227,7 +227,7 @@ def _closest_on_surface(kind, level, px, py, pz, cx, cy, cz, n_iter):  # pragma:
 _NB6 = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _table_seeds(kind, level, n, nb, fv, cp):  # pragma: no cover - jitted
     """fv = f - c on the table; cp = closest point of each sample next to the surface (NaN
     elsewhere), phase units."""
@@ -255,7 +255,7 @@ def _table_seeds(kind, level, n, nb, fv, cp):  # pragma: no cover - jitted
                         cp[i, j, k, 0], cp[i, j, k, 1], cp[i, j, k, 2] = cx, cy, cz
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _table_finish(kind, level, n, cp, ind, fv, reach, out):  # pragma: no cover - jitted
     """Signed distance (cells) of every table sample from its nearest seed's closest point,
     refined by the closest-point iteration where it is below ``reach`` (phase units)."""
@@ -306,7 +306,7 @@ def distance_table(kind: str, n: int, reach_cells: float) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _lookup(table, n, gx, gy, gz):  # pragma: no cover - jitted
     """Periodic trilinear lookup of the table at cell coordinates (gx, gy, gz) × n."""
     fx, fy, fz = np.floor(gx), np.floor(gy), np.floor(gz)
@@ -324,7 +324,7 @@ def _lookup(table, n, gx, gy, gz):  # pragma: no cover - jitted
     return c0 * (1 - tx) + c1 * tx
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _sheet(
     solid, offset, h, band, table, cell, rot, origin, half_t, graded, out
 ):  # pragma: no cover
@@ -352,7 +352,7 @@ def _sheet(
                 out[i, j, k] = min(band, max(-band, v))
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _sheet_blend(
     solid, offset, h, band, table, levels, zlo, zw, rot, origin, half_t, graded, out
 ):  # pragma: no cover - jitted
@@ -467,7 +467,7 @@ _CREASE_DIRS = np.array(
 )
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _crease_mask(v, band, depth, kink, dirs, out):  # pragma: no cover - jitted
     """Inside samples shallower than ``depth`` where the field has a V-shaped kink: along some
     direction the second difference, over the step, exceeds ``kink`` (mm). A convex edge of

@@ -195,7 +195,7 @@ def _surface_points(solid: LevelSet) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return y, n, flat
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _propagate_feet(phi, band, offset, h, surface, foot, dist2, front, cap):  # pragma: no cover
     """Closest-point propagation, in place: from the samples in ``front`` outwards, every
     sample inside or within the band takes the closest of its 26 neighbours' feet (surface
@@ -336,7 +336,7 @@ def _deepen(geo: _Geometry, cap: float) -> None:
     _propagate(geo, front)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _march_thickness(grid, off, h, pts, normals, max_len, max_depth):  # pragma: no cover
     """Twice the largest depth met walking inward from each surface point along -normal
     (stops past the medial axis, out of the solid, or at ``max_depth``)."""
@@ -721,7 +721,7 @@ def _diagram(
 # -------------------------------------------------------------------------------------------
 # boundary closure: tubes along the traces of the cell walls on the shrunk surface
 # -------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nearest_seed(x0, x1, x2, s, seeds, indptr, indices):  # pragma: no cover - jitted
     """Greedy walk on the Delaunay graph from seed ``s``: ends at the nearest seed of x."""
     e0, e1, e2 = x0 - seeds[s, 0], x1 - seeds[s, 1], x2 - seeds[s, 2]
@@ -739,7 +739,7 @@ def _nearest_seed(x0, x1, x2, s, seeds, indptr, indices):  # pragma: no cover - 
         s = nxt
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _tube_value(x0, x1, x2, s, u, r, n0, n1, n2, seeds, indptr, indices, c2max, band):
     """First-order distance to the traces of the walls of cell ``s`` on the shrunk surface
     (``u`` = signed distance to it, ``n`` its normal) minus the strut radius ``r``."""
@@ -764,7 +764,7 @@ def _tube_value(x0, x1, x2, s, u, r, n0, n1, n2, seeds, indptr, indices, c2max, 
     return best
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _trace_tubes(
     flat, shape, offset, h, depth, normal, radius, seeds, indptr, indices, c_max, band
 ):  # pragma: no cover - jitted
