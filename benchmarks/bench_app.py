@@ -2,8 +2,9 @@
 
 For the demo recipe (the phantom, two bodies, porous) at each voxel size:
 
-- **first page**: from the server being up to the first frame painted after the bone's mesh
-  (375 k triangles) arrived in the browser, while the first design computes;
+- **first page**: from the server being up (the browser already open, as the engineer's
+  would be) to the first frame painted after the bone's mesh (375 k triangles, drawn within
+  the display budget) arrived in the browser, while the first design computes;
 - **edits**: from letting go of a control (its value typed into its number box, as
   the page sees it)
   to the first frame painted
@@ -16,7 +17,9 @@ hands it over) and the end of the second animation frame after it, when three.js
 it. Times
 are medians over ``--reps`` edits, each with a different value.
 
-    .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3]
+    .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3] [--detail 50000 0]
+
+``--detail``: the display budgets compared (triangles per drawn mesh, 0: full detail).
 """
 
 from __future__ import annotations
@@ -93,7 +96,7 @@ def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
     from the edit's arrival at the server to the body's mesh sent (``server``: the draft, the
     rest, the design), from sent to painted (``paint``), the engine's own time to the mesh
     (``engine``) and to the whole design (``whole``)."""
-    from bonescaffold.app.edits import get_key
+    from bonescaffold.workflow.recipe_keys import get_key
 
     box = _number_box(page, aria, nth)
     value = round(get_key(app.studio.recipe, key) + step, 2)  # a multiple of the control's step
@@ -122,7 +125,7 @@ def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
     }
 
 
-def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
+def bench_voxel(voxel: float, reps: int, chromium: str, detail: int) -> list[tuple]:
     from playwright.sync_api import sync_playwright
 
     from bonescaffold.app.server import StudioApp
@@ -134,18 +137,19 @@ def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         (work / "demo.toml").write_text(recipe_to_toml(phantom_recipe(voxel=voxel)))
-        studio = Studio.open(work, "demo.toml")
-        app = StudioApp(studio, port=_free_port())
-        t_up = time.time() * 1000.0
-        try:
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=chromium, args=ARGS)
-                page = browser.new_page(viewport={"width": 1400, "height": 900})
-                page.add_init_script(MARK_FRAMES)
+        # the browser is open before the server starts, as the engineer's would be
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=ARGS)
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.add_init_script(MARK_FRAMES)
+            studio = Studio.open(work, "demo.toml", display_triangles=detail)
+            app = StudioApp(studio, port=_free_port())
+            t_up = time.time() * 1000.0
+            try:
                 page.goto(app.url)
                 _wait(lambda: _painted_after(page, 0, "/bone") is not None, 120, "the bone")
                 first = _painted_after(page, 0, "/bone") - t_up
-                rows.append((voxel, "first page (bone drawn)", {"seen": first / 1000.0}))
+                rows.append((voxel, detail, "first page (bone drawn)", {"seen": first / 1000.0}))
                 _wait(
                     lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design"
                 )
@@ -156,34 +160,43 @@ def bench_voxel(voxel: float, reps: int, chromium: str) -> list[tuple]:
                 for name, (aria, nth, key, step) in edits.items():
                     runs = [_one_edit(app, page, aria, nth, key, step) for _ in range(reps)]
                     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-                    rows.append((voxel, name, med))
+                    rows.append((voxel, detail, name, med))
+            finally:
+                app.stop()
                 browser.close()
-        finally:
-            app.stop()
     return rows
 
 
 def main() -> None:
     import shutil
 
+    from bonescaffold.app.display import DISPLAY_TRIANGLES
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.3, 0.2])
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument(
+        "--detail", type=int, nargs="+", default=[DISPLAY_TRIANGLES, 0],
+        help="the studio's display budgets, triangles per drawn mesh (0: full detail)",
+    )  # fmt: skip
     args = ap.parse_args()
     chromium = shutil.which("chromium") or "/usr/bin/chromium"
     rows = []
     for v in args.voxels:
-        rows += bench_voxel(v, args.reps, chromium)
+        for detail in args.detail:
+            rows += bench_voxel(v, args.reps, chromium, detail)
     print(
-        "| voxel (mm) | what | on screen (s) | at the server: edit → mesh sent (s) "
+        "| voxel (mm) | drawn per mesh | what | on screen (s) "
+        "| at the server: edit → mesh sent (s) "
         "| sent → painted (s) | engine to the mesh (s) | whole design (s) |"
     )
-    print("|---|---|---|---|---|---|---|")
-    for v, what, m in rows:
+    print("|---|---|---|---|---|---|---|---|")
+    for v, detail, what, m in rows:
         cells = [
             f"{m[k]:.2f}" if k in m else "" for k in ("seen", "server", "paint", "engine", "whole")
         ]
-        print(f"| {v:g} | {what} | " + " | ".join(cells) + " |")
+        drawn = f"≤ {detail // 1000} k triangles" if detail else "full detail"
+        print(f"| {v:g} | {drawn} | {what} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from . import __version__
+from .app.display import DISPLAY_TRIANGLES
 from .errors import BonescaffoldError, ParameterError
 from .runtime import tune_allocation
 
@@ -123,6 +124,16 @@ def _positive_float(text: str) -> float:
         v = float(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    return v
+
+
+def _display_budget(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a whole number of triangles: {text!r}") from exc
+    if v < 0 or 0 < v < 1000:
+        raise argparse.ArgumentTypeError(f"give 0 (full detail) or at least 1000, not {v}")
     return v
 
 
@@ -375,7 +386,12 @@ def cmd_app(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     studio = Studio.open(
-        workdir, name, label=args.label, threshold=args.threshold, draft_voxel=args.draft_voxel
+        workdir,
+        name,
+        label=args.label,
+        threshold=args.threshold,
+        draft_voxel=args.draft_voxel,
+        display_triangles=args.display_triangles,
     )
     app = StudioApp(studio, host=args.host, port=args.port)
 
@@ -657,6 +673,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--draft-voxel", type=_positive_float, default=0.4,
         help="voxel (mm) of the preview while a control moves",
+    )  # fmt: skip
+    s.add_argument(
+        "--display-triangles", type=_display_budget, default=DISPLAY_TRIANGLES,
+        help="the most triangles drawn per mesh, for the eye only (0: full detail; "
+        f"default {DISPLAY_TRIANGLES})",
     )  # fmt: skip
     s.set_defaults(func=cmd_app)
     add_study_parser(sub)

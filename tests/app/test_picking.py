@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bonescaffold.app.picking import Hit, RayPicker, display_mesh
+from bonescaffold.app.picking import Hit, RayPicker
 from bonescaffold.errors import ParameterError
 from bonescaffold.mesh.core import Mesh
 
@@ -157,26 +157,46 @@ def test_a_mesh_without_faces_is_refused():
         RayPicker(Mesh(np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64)))
 
 
-def test_display_mesh_is_the_mesh_itself_under_the_limit():
-    mesh = box()
-    assert display_mesh(mesh, max_triangles=12) is mesh
-    assert display_mesh(mesh) is mesh
+def _lattice_sphere() -> Mesh:
+    """A marching-cubes sphere (radius 10 mm, voxel 1 mm): many edges in lattice planes."""
+    from skimage.measure import marching_cubes
+
+    g = np.arange(-13.0, 14.0)
+    x, y, z = np.meshgrid(g, g, g, indexing="ij")
+    v, f, _, _ = marching_cubes(np.sqrt(x * x + y * y + z * z) - 10.0, 0.0)
+    mesh = Mesh(v - 13.0, f.astype(np.int64))
+    return mesh if mesh.volume > 0 else Mesh(mesh.vertices, mesh.faces[:, ::-1])  # outwards
 
 
-def test_display_mesh_reduces_a_fine_mesh_to_the_limit():
-    tm = trimesh.creation.icosphere(subdivisions=5, radius=10.0)
-    mesh = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces), name="sphere")
-    assert mesh.n_faces == 20480
-    small = display_mesh(mesh, max_triangles=1000)
-    assert 0 < small.n_faces <= 1000
-    assert small.name == "sphere"
-    f = small.faces
-    assert f.min() >= 0 and f.max() < small.n_vertices
-    # no collapsed triangles
-    assert np.all((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]))
-    # cluster centres are averages of sphere vertices: inside the sphere, near its surface
-    r = np.linalg.norm(small.vertices, axis=1)
-    assert r.max() <= 10.0 + 1e-9
-    assert r[np.unique(f)].min() > 7.0
-    # the input is untouched
-    assert mesh.n_faces == 20480
+def _facing_aims(mesh: Mesh, origin: np.ndarray, rng) -> np.ndarray:
+    """Points on edges (at exact fractions) and vertices whose every triangle faces
+    ``origin`` clearly: a ray from there to one of them crosses the surface, it does not
+    graze a silhouette."""
+    v, f = mesh.vertices, mesh.faces
+    n = mesh.face_normals
+    to = v[f].mean(axis=1) - origin
+    front = np.einsum("ij,ij->i", n, to) < -0.3 * np.linalg.norm(to, axis=1)
+    fan_front = np.ones(len(v), bool)
+    np.logical_and.at(fan_front, f.ravel(), np.repeat(front, 3))
+    both = fan_front[f[:, 0]] & fan_front[f[:, 1]]  # the edge's two triangles face the origin
+    pick = rng.choice(np.flatnonzero(both), 200, replace=False)
+    lam = rng.choice([0.25, 0.5, 0.75], size=len(pick))[:, None]
+    on_edges = v[f[pick, 0]] + lam * (v[f[pick, 1]] - v[f[pick, 0]])
+    vertices = v[rng.choice(np.flatnonzero(fan_front), 200, replace=False)]
+    return np.concatenate([on_edges, vertices])
+
+
+def test_rays_through_edges_and_vertices_never_slip_between_triangles():
+    mesh = _lattice_sphere()
+    picker = RayPicker(mesh)
+    rng = np.random.default_rng(3)
+    # cameras on the lattice's axes and planes, as a default view puts them
+    for origin in ([40.0, 0.0, 0.0], [0.0, -40.0, 0.0], [30.0, 0.0, 30.0], [25.0, 25.0, 25.0]):
+        o = np.asarray(origin)
+        aims = _facing_aims(mesh, o, rng)
+        missed = [a for a in aims if picker.pick(o, a - o) is None]
+        assert missed == [], f"{len(missed)} of {len(aims)} rays from {origin} missed"
+        # the hit is the first crossing: the aimed point itself, on the near side
+        for a in aims[:50]:
+            hit = picker.pick(o, a - o)
+            assert abs(hit.distance - np.linalg.norm(a - o)) < 1e-9

@@ -352,3 +352,58 @@ def test_results_show_both_pore_means(app):
     assert "wholly inside" in text
     _from_browser(app.arch, "none (solid)")
     _settle(app)
+
+
+def test_first_value_of_a_drag_is_computed_in_full_and_the_rest_as_drafts(app, monkeypatch):
+    import time
+
+    key = "roi.radius"
+    r0 = app.studio.recipe.roi.radius
+    calls: list[bool] = []
+    monkeypatch.setattr(app, "recompute", lambda draft: calls.append(draft))
+    app._cost[key] = 10.0  # a slow control: its values while it moves are drafts
+    app._last_drag = -float("inf")
+    assert app.edit(key, r0 + 0.5, dragging=True)  # a typed value or a click on the track
+    assert calls == [False]
+    assert app.edit(key, r0 + 1.0, dragging=True)  # the slider moves on
+    assert calls == [False, True]
+    time.sleep(app.settle_s + 0.3)  # at rest: the recipe's voxel follows the draft
+    assert calls == [False, True, False]
+    # after a rest, a new gesture starts in full again
+    assert app.edit(key, r0 + 1.5, dragging=True)
+    assert calls[-1] is False
+    time.sleep(app.settle_s + 0.3)
+    monkeypatch.undo()
+    app._cost.pop(key)
+    assert app.edit(key, r0)
+    _settle(app)
+    assert app.studio.last.recipe.roi.radius == r0
+
+
+def test_detail_drawn_reduces_the_drawn_meshes_only(app):
+    from bonescaffold.app.display import DISPLAY_TRIANGLES
+
+    bone = app.studio.bone
+    assert bone.n_faces > DISPLAY_TRIANGLES  # the phantom's 375 k triangles
+    assert app.detail.value == f"≤ {DISPLAY_TRIANGLES // 1000} k triangles"
+    assert 0 < len(app._nodes["bone"].faces) <= DISPLAY_TRIANGLES
+    _from_browser(app.detail, "full")
+    assert len(app._nodes["bone"].faces) == bone.n_faces
+    assert app.studio.display_triangles == 0
+    for b, m in app.studio.last.solids.items():
+        assert len(app._nodes[f"solid/{b}"].faces) == m.n_faces
+    _from_browser(app.detail, "≤ 50 k triangles")
+    assert len(app._nodes["bone"].faces) <= 50_000
+    # picking and the engine keep the full-resolution bone
+    assert app.studio.bone is bone
+    hit = app.studio.picker.pick(*_ray_at_bone(bone))
+    assert hit is not None and 0 <= hit.face < bone.n_faces
+    _from_browser(app.detail, f"≤ {DISPLAY_TRIANGLES // 1000} k triangles")
+
+
+def _ray_at_bone(bone):
+    """A ray from outside the bone's box at its centre line, towards it (origin, direction)."""
+    lo, hi = bone.vertices.min(axis=0), bone.vertices.max(axis=0)
+    mid = 0.5 * (lo + hi)
+    origin = np.array([mid[0], lo[1] - 50.0, mid[2]])
+    return origin, np.array([0.0, 1.0, 0.0])

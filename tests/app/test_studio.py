@@ -11,6 +11,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 
+from bonescaffold.app.display import DISPLAY_TRIANGLES
 from bonescaffold.app.edits import default_roi, point
 from bonescaffold.app.studio import Preview, Studio, Superseded
 from bonescaffold.design.frame import Cylinder
@@ -89,7 +90,8 @@ def test_open_the_phantom(opened, wd):
     assert opened.labels == []
     assert opened.source is None
     assert opened.bone.n_faces > 1000
-    assert opened.bone_view is opened.bone  # under the display limit
+    # the phantom's 375 k triangles are drawn reduced to the default budget
+    assert 0.9 * DISPLAY_TRIANGLES <= opened.bone_view.n_faces <= DISPLAY_TRIANGLES
     assert opened.history.labels() == [("opened", True)]
     assert opened.refusal is None and opened.last is None
     # the ROI's axis runs through the bone

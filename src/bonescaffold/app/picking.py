@@ -1,9 +1,9 @@
 """Pointing at the bone: a ray from the browser's camera against the full-resolution mesh.
 
 The browser sends a click as a ray (origin and direction, world mm). The hit is computed
-here, exactly (Möller–Trumbore in float64 against every triangle of the input mesh), never
-on the decimated mesh the browser draws: a flange line or ROI end point lands on the bone
-the engine sees.
+here, in float64 against every triangle of the input mesh with a watertight test (no ray
+slips between two triangles), never on the reduced mesh the browser draws: a flange line or
+ROI end point lands on the bone the engine sees.
 """
 
 from __future__ import annotations
@@ -14,9 +14,6 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..mesh.core import Mesh
-
-#: a ray parallel to a triangle's plane within this (relative) is a miss for that triangle
-_PARALLEL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -31,7 +28,7 @@ class Hit:
 
 
 class RayPicker:
-    """Exact ray–mesh intersection against one mesh (edges precomputed once).
+    """Ray–mesh intersection against every triangle of one mesh (edges precomputed once).
 
     Parameters
     ----------
@@ -41,30 +38,30 @@ class RayPicker:
     def __init__(self, mesh: Mesh) -> None:
         if mesh.n_faces == 0:
             raise ParameterError("the bone mesh has no faces to point at")
-        tri = mesh.vertices[mesh.faces]
+        tri = mesh.vertices[mesh.faces].astype(np.float64)
         self.mesh = mesh
-        self._a = np.ascontiguousarray(tri[:, 0])
-        self._e1 = np.ascontiguousarray(tri[:, 1] - tri[:, 0])
-        self._e2 = np.ascontiguousarray(tri[:, 2] - tri[:, 0])
+        self._corners = [np.ascontiguousarray(tri[:, i]) for i in range(3)]
+        # per edge (corner i -> i+1): its direction and moment, the edge's Plücker coordinates
+        self._dir = [self._corners[(i + 1) % 3] - self._corners[i] for i in range(3)]
+        self._moment = [np.cross(self._corners[i], self._corners[(i + 1) % 3]) for i in range(3)]
+        self._normal = np.cross(self._dir[0], self._corners[2] - self._corners[0])
 
     def hits(self, origin, direction) -> list[Hit]:
-        """Every crossing of the ray with the mesh, nearest first (t > 0 only)."""
+        """Every crossing of the ray with the mesh, nearest first (t > 0 only).
+
+        Watertight: a triangle is crossed when the ray passes on the same side of its three
+        edges (Plücker side products, zero counting as either side). The product of an edge
+        seen from its two triangles is the same number with opposite signs, bit for bit, so a
+        ray through a shared edge or vertex crosses at least one of its triangles; a ray never
+        slips between neighbours by rounding.
+        """
         o, d = _ray(origin, direction)
-        p = np.cross(d, self._e2)
-        det = np.einsum("ij,ij->i", self._e1, p)
-        scale = np.linalg.norm(self._e1, axis=1) * np.linalg.norm(self._e2, axis=1)
-        ok = np.abs(det) > _PARALLEL * np.maximum(scale, 1e-300)
-        idx = np.flatnonzero(ok)
-        inv = 1.0 / det[idx]
-        s = o - self._a[idx]
-        u = np.einsum("ij,ij->i", s, p[idx]) * inv
-        keep = (u >= 0.0) & (u <= 1.0)
-        idx, s, u, inv = idx[keep], s[keep], u[keep], inv[keep]
-        q = np.cross(s, self._e1[idx])
-        v = (q @ d) * inv
-        keep = (v >= 0.0) & (u + v <= 1.0)
-        idx, q, inv = idx[keep], q[keep], inv[keep]
-        t = np.einsum("ij,ij->i", q, self._e2[idx]) * inv
+        m = np.cross(o, d)  # the ray's moment
+        s0, s1, s2 = (_side(self._moment[i], self._dir[i], d, m) for i in range(3))
+        inside = ((s0 >= 0) & (s1 >= 0) & (s2 >= 0)) | ((s0 <= 0) & (s1 <= 0) & (s2 <= 0))
+        dn = self._normal @ d
+        idx = np.flatnonzero(inside & (dn != 0.0))  # a ray in a face's plane meets its edges
+        t = np.einsum("ij,ij->i", self._corners[0][idx] - o, self._normal[idx]) / dn[idx]
         front = t > 0.0
         idx, t = idx[front], t[front]
         order = np.lexsort((idx, t))  # ties (a ray through an edge): the lower face first
@@ -93,6 +90,19 @@ class RayPicker:
         return Hit(mid, entry.face, 0.5 * (entry.distance + exit_.distance), entry.normal)
 
 
+def _side(moment: np.ndarray, direction: np.ndarray, d: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Per edge a→b (moment a×b, direction b−a), the side of the ray (direction ``d``, moment
+    ``m``) it passes: d·(a×b) + m·(b−a). Elementwise products and sums in a fixed order (no
+    BLAS, no fused multiply-add), so that the reversed edge gives exactly the negated value."""
+    out = moment[:, 0] * d[0]
+    out += moment[:, 1] * d[1]
+    out += moment[:, 2] * d[2]
+    out += direction[:, 0] * m[0]
+    out += direction[:, 1] * m[1]
+    out += direction[:, 2] * m[2]
+    return out
+
+
 def _ray(origin, direction) -> tuple[np.ndarray, np.ndarray]:
     o = np.asarray(origin, dtype=np.float64).reshape(-1)
     d = np.asarray(direction, dtype=np.float64).reshape(-1)
@@ -106,32 +116,3 @@ def _ray(origin, direction) -> tuple[np.ndarray, np.ndarray]:
     if n == 0.0:
         raise ParameterError("a ray's direction must not be zero")
     return o, d / n
-
-
-def display_mesh(mesh: Mesh, max_triangles: int = 500_000) -> Mesh:
-    """The mesh the browser draws: ``mesh`` itself up to ``max_triangles``, else a vertex-
-    clustering reduction (for the eye only: picking and the engine use ``mesh``).
-
-    The cluster size grows until the triangle count fits; clustered vertices are averaged and
-    triangles that collapse are dropped.
-    """
-    if mesh.n_faces <= max_triangles:
-        return mesh
-    v = mesh.vertices
-    lo = v.min(axis=0)
-    mean_edge = float(np.mean(np.linalg.norm(v[mesh.faces[:, 1]] - v[mesh.faces[:, 0]], axis=1)))
-    cell = mean_edge * np.sqrt(mesh.n_faces / max_triangles)
-    while True:
-        key = np.floor((v - lo) / cell).astype(np.int64)
-        _, cluster, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        cluster = cluster.reshape(-1)
-        f = cluster[mesh.faces]
-        good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
-        f = f[good]
-        if len(f) <= max_triangles:
-            break
-        cell *= 1.2
-    centers = np.zeros((len(counts), 3))
-    np.add.at(centers, cluster, v)
-    centers /= counts[:, None]
-    return Mesh(centers, f, name=mesh.name)

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import BonescaffoldError
 from ..porous.api import ARCHITECTURES, TPMS
+from .display import DISPLAY_CHOICES, display_mesh
 from .edits import without_body_b
 from .studio import Preview, Studio, Superseded
 from .workdir import list_inputs, save_upload
@@ -98,16 +99,19 @@ class StudioApp:
         self.live_s = 0.3
         self._edited: str | None = None  # the key of the last edit
         self._draft_waits = False  # a draft was queued: the final design follows at rest
+        self._last_drag = -float("inf")  # time.monotonic() of a slider's last value
         self._bindings: list[Binding] = []
         self._nodes: dict[str, Any] = {}
+        self._drawn_meshes: dict[str, tuple] = {}  # node -> (engine mesh, budget, drawn mesh)
         self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
         self._handles: dict[str, Any] = {}  # the ROI end points' drag handles
         self._export_to: str | None = None  # an output folder asked for, written after a design
         self._play: threading.Thread | None = None
         self.last_drawn: float = 0.0  # time.time() when the last meshes were sent
         self.events: list[tuple[float, str]] = []  # (time, what) for benchmarks and tests
-        self._build_gui()
+        # the bone first: a page that connects gets the scene before the many controls
         self._draw_bone()
+        self._build_gui()
         self._draw_guides()
         self.server.scene.on_click()(self._on_click)
         self.server.on_client_connect(self._on_connect)
@@ -322,6 +326,16 @@ class StudioApp:
             self.show_porous = gui.add_checkbox("porous bodies", True)
             for h in (self.show_bone, self.translucent, self.show_solid, self.show_porous):
                 h.on_update(lambda e: self._redraw_views())
+            self.detail = gui.add_dropdown(
+                "detail drawn",
+                tuple(
+                    _detail_label(n)
+                    for n in sorted({*DISPLAY_CHOICES, self.studio.display_triangles}, key=_order)
+                ),
+                initial_value=_detail_label(self.studio.display_triangles),
+                hint="the most triangles drawn per mesh; picking and the outputs keep full detail",
+            )
+            self.detail.on_update(self._on_detail)
             self.clip_on = gui.add_checkbox("cross-section", False)
             self.clip_axis = gui.add_dropdown("section normal", ("x", "y", "z"), initial_value="y")
             self.clip_at = gui.add_slider("section at (%)", 0.0, 100.0, 1.0, 50.0)
@@ -525,7 +539,12 @@ class StudioApp:
     def _after_edit(self, dragging: bool) -> None:
         self._sync_history()
         if dragging:
-            live = self._cost.get(self._edited or "", float("inf")) <= self.live_s
+            # the first value of a gesture is computed in full: a typed value or a click on
+            # the track is the only one; the values that follow while it moves are drafts
+            now = time.monotonic()
+            moving = now - self._last_drag < self.settle_s
+            self._last_drag = now
+            live = not moving or self._cost.get(self._edited or "", float("inf")) <= self.live_s
             self._draft_waits = not live
             self.recompute(draft=not live)
             if self._timer is not None:
@@ -977,16 +996,18 @@ class StudioApp:
     def _draw_bone(self) -> None:
         with self._draw_lock:
             m = self.studio.bone_view
-            if self.clip_on.value:
+            built = hasattr(self, "clip_on")  # before the controls exist: their defaults
+            clip = built and self.clip_on.value
+            if clip:
                 m = self._clipped(m)
             self._nodes["bone"] = self.server.scene.add_mesh_simple(
                 "/bone",
                 m.vertices.astype(np.float32),
                 m.faces.astype(np.uint32),
                 color=BONE_RGB,
-                opacity=0.35 if self.translucent.value else None,
-                visible=self.show_bone.value,
-                side="double" if self.clip_on.value else "front",
+                opacity=0.35 if built and self.translucent.value else None,
+                visible=not built or self.show_bone.value,
+                side="double" if clip else "front",
             )
 
     def _draw_solids(self, prev: Preview) -> None:
@@ -1026,7 +1047,7 @@ class StudioApp:
                 node.visible = self.show_solid.value and not self.show_porous.value
 
     def _mesh_node(self, name: str, m, rgb, visible: bool) -> None:
-        m = self._clipped(m)
+        m = self._clipped(self._drawn(name, m))
         self._nodes[name] = self.server.scene.add_mesh_simple(
             f"/{name}",
             m.vertices.astype(np.float32),
@@ -1035,6 +1056,16 @@ class StudioApp:
             visible=visible,
             side="double" if self.clip_on.value else "front",
         )
+
+    def _drawn(self, name: str, m):
+        """``m`` reduced to the display budget, reduced once per mesh and budget."""
+        budget = self.studio.display_triangles
+        held = self._drawn_meshes.get(name)
+        if held is not None and held[0] is m and held[1] == budget:
+            return held[2]
+        view = display_mesh(m, budget)
+        self._drawn_meshes[name] = (m, budget, view)
+        return view
 
     def _clipped(self, m):
         if not self.clip_on.value:
@@ -1051,6 +1082,12 @@ class StudioApp:
         normal = np.zeros(3)
         normal[ax] = 1.0
         return clip_mesh(m, at * normal, normal)
+
+    def _on_detail(self, event) -> None:
+        n = _detail_from_label(self.detail.value)
+        with self._draw_lock:
+            self.studio.set_display_triangles(n)
+            self._redraw_views_now()
 
     def _redraw_views(self) -> None:
         """The scene again for the View tab's toggles and cross-section."""
@@ -1421,3 +1458,22 @@ def _hex(rgb) -> str:
 
 def _md(text: str) -> str:
     return text.replace("|", "\\|").replace("*", "\\*").replace("_", "\\_")
+
+
+def _detail_label(n: int) -> str:
+    """The View tab's name of a display budget: ``full`` or ``≤ 100 k triangles``."""
+    if n == 0:
+        return "full"
+    return f"≤ {n // 1000} k triangles" if n % 1000 == 0 else f"≤ {n} triangles"
+
+
+def _detail_from_label(label: str) -> int:
+    if label == "full":
+        return 0
+    n = int(label.split()[1])
+    return n * 1000 if " k " in label else n
+
+
+def _order(n: int) -> float:
+    """Budgets from full detail (0) down to the smallest."""
+    return -float("inf") if n == 0 else -n

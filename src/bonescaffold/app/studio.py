@@ -20,9 +20,10 @@ from ..mesh.core import Mesh
 from ..workflow.recipe import Recipe, load_recipe, parse_recipe, recipe_to_toml, with_voxel
 from ..workflow.recipe_keys import set_key
 from ..workflow.run import Workflow, write_outputs
+from .display import DISPLAY_TRIANGLES, display_mesh
 from .edits import Placement, default_roi
 from .history import History
-from .picking import Hit, RayPicker, display_mesh
+from .picking import Hit, RayPicker
 from .workdir import inside, kind_of
 
 #: voxel (mm) of the preview while a control is being dragged
@@ -85,6 +86,8 @@ class Studio:
         (used when it is coarser than the recipe's voxel).
     bone : the bone surface (world mm) and the labels of its label volume ([] for a mesh or
         the phantom), when already at hand; None: read or built from ``recipe.input``.
+    display_triangles : the most triangles of a mesh drawn in the browser (0: full detail);
+        see :mod:`.display`.
     """
 
     def __init__(
@@ -96,6 +99,7 @@ class Studio:
         cache_dir: Path | None = None,
         draft_voxel: float = DRAFT_VOXEL_MM,
         bone: tuple[Mesh, list[int]] | None = None,
+        display_triangles: int = DISPLAY_TRIANGLES,
     ) -> None:
         self.workdir = Path(workdir).resolve()
         self.source = source
@@ -111,7 +115,18 @@ class Studio:
         # (``bone``: the surface and labels :meth:`open` already read, not read again)
         self.bone, self.labels = _bone_surface(recipe) if bone is None else bone
         self.picker = RayPicker(self.bone)
-        self.bone_view = display_mesh(self.bone)
+        self.display_triangles = 0
+        self.bone_view = self.bone
+        self.set_display_triangles(display_triangles)
+
+    def set_display_triangles(self, n: int) -> None:
+        """Draw every mesh with at most ``n`` triangles (0: full detail); the bone's drawn
+        mesh (:attr:`bone_view`) follows. Picking keeps the full-resolution bone."""
+        n = int(n)
+        if n == self.display_triangles:
+            return
+        self.bone_view = display_mesh(self.bone, n)
+        self.display_triangles = n
 
     # opening ---------------------------------------------------------------------------
     @classmethod
