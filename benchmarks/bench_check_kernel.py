@@ -9,7 +9,9 @@ in an STL: float32) and a gyroid body on a 40 mm block are checked by ``check_me
 over, alternating: as made (the mesh claims its lattice, so the self-intersection test runs
 on its cells, :mod:`bonescaffold.mesh.lattice_intersection`) and with the claim removed (the
 general broad phase of :mod:`bonescaffold.mesh.intersection`). Both must give the same report.
-Wall-clock medians after a warm-up; the self-intersection test alone is timed the same way,
+Wall-clock medians after a warm-up, with the allocator settings every ``bonescaffold``
+command applies (:func:`bonescaffold.runtime.tune_allocation`); the self-intersection test
+alone is timed the same way,
 and the rest of the check (weld, edges, fans, shells, duplicates) is their difference.
 """
 
@@ -32,6 +34,7 @@ from bonescaffold.mesh.lattice_intersection import lattice_intersecting_pairs
 from bonescaffold.mesh.stored import as_stored
 from bonescaffold.mesh.weld import weld_vertices
 from bonescaffold.porous.tpms import tpms_sheet
+from bonescaffold.runtime import tune_allocation
 
 
 def meshes(voxel: float) -> dict[str, Mesh]:
@@ -60,6 +63,7 @@ def main() -> None:
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.3, 0.2])
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
+    tune_allocation()  # the allocator settings every bonescaffold command runs with
     print(f"numba threads: {numba.get_num_threads()}")
     rows = []
     for voxel in args.voxels:

@@ -58,3 +58,19 @@ def test_vertex_ring_in_first_seen_order():
     np.testing.assert_array_equal(_ring_of(0, start, items, F, 8), [1, 2, 3, 4])
     np.testing.assert_array_equal(_ring_of(0, start, items, F, 2), [1, 2])  # at most cap
     np.testing.assert_array_equal(_ring_of(6, start, items, F, 8), [5, 7])
+
+
+def test_bucket_by_vertex_in_several_ranges_is_the_stable_sort():
+    rng = np.random.default_rng(5)
+    keys = rng.integers(-1, 5000, size=400_000)
+    start, order = bucket_by_vertex(keys, 5000, 2)
+    keep = np.flatnonzero(keys >= 0)
+    ref = keep[np.argsort(keys[keep], kind="stable")]
+    assert np.array_equal(order, ref)
+    assert np.array_equal(
+        start, np.concatenate([[0], np.cumsum(np.bincount(keys[keep], minlength=5000))])
+    )
+    # the same whatever the number of ranges (and threads)
+    for nchunk in (1, 3, 7):
+        s1, o1 = bucket_by_vertex(keys, 5000, nchunk)
+        assert np.array_equal(s1, start) and np.array_equal(o1, order)

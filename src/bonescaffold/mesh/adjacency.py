@@ -9,13 +9,13 @@ Python and from other kernels.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 __all__ = ["bucket_by_vertex", "vertex_faces", "vertex_ring"]
 
 
-@njit(cache=True, nogil=True)
-def bucket_by_vertex(keyvert, n_vertices):
+@njit(cache=True, nogil=True, parallel=True)
+def bucket_by_vertex(keyvert, n_vertices, nchunk=1):
     """Stable counting sort of items by a vertex id (-1 = skip): (start (n+1,), order).
 
     Parameters
@@ -24,6 +24,9 @@ def bucket_by_vertex(keyvert, n_vertices):
         The vertex of each item, or -1 for an item to leave out.
     n_vertices : int
         Number of vertices.
+    nchunk : int
+        Ranges of the items counted and placed in parallel (e.g. the number of threads);
+        the result is the same for any number.
 
     Returns
     -------
@@ -32,19 +35,29 @@ def bucket_by_vertex(keyvert, n_vertices):
     order : (start[-1],) int64
         Item indices, ascending within each vertex.
     """
-    start = np.zeros(n_vertices + 1, dtype=np.int64)
-    for h in range(keyvert.shape[0]):
-        if keyvert[h] >= 0:
-            start[keyvert[h] + 1] += 1
-    for v in range(n_vertices):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    order = np.empty(start[n_vertices], dtype=np.int64)
-    for h in range(keyvert.shape[0]):
-        v = keyvert[h]
-        if v >= 0:
-            order[fill[v]] = h
-            fill[v] += 1
+    nh = keyvert.shape[0]
+    nchunk = max(1, min(nchunk, nh))
+    counts = np.zeros((nchunk, n_vertices), dtype=np.int64)
+    for c in prange(nchunk):
+        for h in range(c * nh // nchunk, (c + 1) * nh // nchunk):
+            if keyvert[h] >= 0:
+                counts[c, keyvert[h]] += 1
+    start = np.empty(n_vertices + 1, dtype=np.int64)
+    run = 0
+    for v in range(n_vertices):  # counts become each range's first slot for the vertex
+        start[v] = run
+        for c in range(nchunk):
+            k = counts[c, v]
+            counts[c, v] = run
+            run += k
+    start[n_vertices] = run
+    order = np.empty(run, dtype=np.int64)
+    for c in prange(nchunk):
+        for h in range(c * nh // nchunk, (c + 1) * nh // nchunk):
+            v = keyvert[h]
+            if v >= 0:
+                order[counts[c, v]] = h
+                counts[c, v] += 1
     return start, order
 
 

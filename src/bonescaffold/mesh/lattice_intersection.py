@@ -186,8 +186,11 @@ def _hash_slot(key, mask):  # pragma: no cover - jitted
 def _table(keys):  # pragma: no cover - jitted
     """Open-addressing set of the keys >= 0, and whether one of them came twice."""
     n = keys.shape[0]
+    used = 0
+    for r in range(n):
+        used += keys[r] >= 0
     size = 1
-    while size < 2 * n + 2:
+    while size < 2 * used + 2:
         size *= 2
     mask = size - 1
     table = np.full(size, -1, dtype=np.int64)
@@ -205,26 +208,48 @@ def _table(keys):  # pragma: no cover - jitted
     return table, twice
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _any_member(table, keys):  # pragma: no cover - jitted
     """Whether a key >= 0 of ``keys`` is in the :func:`_table` ``table``."""
     mask = table.shape[0] - 1
-    for r in range(keys.shape[0]):
-        k = keys[r]
-        if k < 0:
-            continue
-        s = _hash_slot(k, mask)
-        while table[s] != -1:
-            if table[s] == k:
-                return True
-            s = (s + 1) & mask
-    return False
+    n = keys.shape[0]
+    nchunk = max(1, min(n, 256))
+    hit = np.zeros(nchunk, dtype=np.bool_)
+    for c in prange(nchunk):
+        for r in range(c * n // nchunk, (c + 1) * n // nchunk):
+            k = keys[r]
+            if k < 0:
+                continue
+            s = _hash_slot(k, mask)
+            while table[s] != -1:
+                if table[s] == k:
+                    hit[c] = True
+                    break
+                s = (s + 1) & mask
+            if hit[c]:
+                break
+    return hit.any()
+
+
+@njit(cache=True, nogil=True)
+def _bounds(idx):  # pragma: no cover - jitted
+    """Per column the least and the greatest of an (n, 3) int64 array (n >= 1)."""
+    lo = idx[0].copy()
+    hi = idx[0].copy()
+    for r in range(1, idx.shape[0]):
+        for a in range(3):
+            x = idx[r, a]
+            if x < lo[a]:
+                lo[a] = x
+            elif x > hi[a]:
+                hi[a] = x
+    return lo, hi
 
 
 def _box_keys(idx: np.ndarray, extra: int, sel: np.ndarray) -> np.ndarray | None:
     """:func:`_keys` of ``idx`` in its bounding box, or None when they would overflow."""
-    lo = idx.min(axis=0)
-    dims = idx.max(axis=0) - lo + 1
+    lo, hi = _bounds(idx)
+    dims = hi - lo + 1
     if float(np.prod(dims.astype(np.float64))) * extra >= 2.0**62:
         return None
     return _keys(idx, lo, dims, extra, sel)
@@ -271,13 +296,15 @@ def lattice_intersecting_pairs(
     if not ok.all():
         return None
     # a face's key is the cell's above it: the cells' box grown by one
-    lo = cell.min(axis=0)
-    dims = cell.max(axis=0) - lo + 2
+    lo, hi = _bounds(cell)
+    dims = hi - lo + 2
     if float(np.prod(dims.astype(np.float64))) * 3 >= 2.0**62:
         return None
     cell_keys = _keys(cell, lo, dims, 1, np.zeros(len(F), dtype=np.int64))
     k02, k13 = _opposite_segments(F, base, on, cell, lo, dims)
-    if _any_member(_table(k02[k02 >= 0])[0], k13[k13 >= 0]):
+    n02, n13 = int(np.count_nonzero(k02 >= 0)), int(np.count_nonzero(k13 >= 0))
+    small, large = (k02, k13) if n02 <= n13 else (k13, k02)  # a set of the fewer, probed
+    if _any_member(_table(small)[0], large):
         return None  # two edges in one cell face cross (the general test counts the pairs)
     order = np.argsort(cell_keys, kind="stable").astype(np.int64)
     sk = cell_keys[order]

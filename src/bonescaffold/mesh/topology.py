@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -125,6 +126,11 @@ def _fill_edges(faces, V, start, order, upper, first, ne):  # pragma: no cover -
     return he_edge, ends, count, forward, he, length
 
 
+def _ranges(n_items: int) -> int:
+    """Ranges for a parallel counting sort of ``n_items``: one a thread, 64 k items at least."""
+    return max(1, min(numba.get_num_threads(), n_items // 65536))
+
+
 def _edge_table(faces: np.ndarray, V: np.ndarray) -> tuple:
     """Group the 3m half-edges into undirected edges (O(m), parallel over vertices).
 
@@ -133,7 +139,7 @@ def _edge_table(faces: np.ndarray, V: np.ndarray) -> tuple:
     deterministic, whatever the number of threads.
     """
     lower, upper, loops = _half_edges(faces)
-    start, order = bucket_by_vertex(lower, V.shape[0])
+    start, order = bucket_by_vertex(lower, V.shape[0], _ranges(len(lower)))
     per_vertex = _edges_per_vertex(start, order, upper)
     first = np.zeros(len(per_vertex) + 1, dtype=np.int64)
     np.cumsum(per_vertex, out=first[1:])
@@ -213,8 +219,74 @@ def vertex_fans(faces: np.ndarray, topo: Topology, n_vertices: int) -> np.ndarra
     """
     if len(faces) == 0:
         return np.zeros(n_vertices, dtype=np.int64)
+    corners = np.bincount(faces.ravel(), minlength=n_vertices)
+    if _one_fan_each(faces, topo.he_edge, topo.edge_count, topo.edge_he, corners):
+        return (corners > 0).astype(np.int64)
     roots = _fan_roots(faces, topo.edge_count, topo.edge_he)
     return np.bincount(faces.ravel()[roots], minlength=n_vertices)
+
+
+@njit(cache=True, nogil=True)
+def _first_corners(faces, n_vertices):  # pragma: no cover - jitted
+    first = np.full(n_vertices, -1, dtype=np.int64)
+    for c in range(3 * faces.shape[0] - 1, -1, -1):
+        first[faces[c // 3, c % 3]] = c
+    return first
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _one_fan_each(faces, he_edge, edge_count, edge_he, corners):  # pragma: no cover - jitted
+    """Whether every used vertex has exactly one fan, by walking around each vertex (in
+    parallel) from one of its corners across its edges; each edge must have two faces and
+    the walk must come back having met every corner of the vertex. False as soon as one
+    vertex is not such a disk (the union-find of :func:`_fan_roots` then counts the fans)."""
+    n = corners.shape[0]
+    first = _first_corners(faces, n)
+    nchunk = max(1, min(n, 256))
+    bad = np.zeros(nchunk, dtype=np.bool_)
+    for k in prange(nchunk):
+        for v in range(k * n // nchunk, (k + 1) * n // nchunk):
+            c0 = first[v]
+            if c0 < 0:
+                continue
+            h = c0  # half-edge 3f+i leaves v (corner 3f+i) in face f
+            steps = 1
+            ok = True
+            while True:
+                e = he_edge[h]
+                if e < 0 or edge_count[e] != 2:
+                    ok = False
+                    break
+                t = edge_he[e, 0] if edge_he[e, 0] != h else edge_he[e, 1]
+                g = t // 3
+                j = -1
+                for q in range(3):
+                    if faces[g, q] == v:
+                        if j >= 0:
+                            ok = False  # v twice in one face
+                        j = q
+                if not ok or j < 0:
+                    ok = False
+                    break
+                if 3 * g + j == c0:
+                    break
+                steps += 1
+                if steps > corners[v]:
+                    ok = False
+                    break
+                out_h = 3 * g + j  # g's half-edges at v: leaving it and (j + 2) entering it
+                in_h = 3 * g + (j + 2) % 3
+                if t == out_h:
+                    h = in_h
+                elif t == in_h:
+                    h = out_h
+                else:
+                    ok = False
+                    break
+            if not ok or steps != corners[v]:
+                bad[k] = True
+                break
+    return not bad.any()
 
 
 @njit(cache=True, nogil=True)
@@ -297,11 +369,19 @@ def short_edge_faces(
     -------
     (m,) bool
     """
-    he = topo.he_edge.reshape(-1, 3)
-    short = np.ones(he.shape, dtype=bool)  # loops (-1) are zero-length
-    ok = he >= 0
-    short[ok] = lengths[he[ok]] < tol
-    return short.any(axis=1) if len(faces) else np.zeros(0, dtype=bool)
+    return _short_faces(topo.he_edge, np.ascontiguousarray(lengths, dtype=np.float64), float(tol))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _short_faces(he_edge, lengths, tol):  # pragma: no cover - jitted
+    m = he_edge.shape[0] // 3
+    out = np.zeros(m, dtype=np.bool_)
+    for f in prange(m):
+        for i in range(3):
+            e = he_edge[3 * f + i]
+            if e < 0 or lengths[e] < tol:  # a loop (-1) is a zero-length edge
+                out[f] = True
+    return out
 
 
 # --------------------------------------------------------------------------------------------
