@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
+from numba import njit, prange
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,11 +72,13 @@ class Mesh:
     @cached_property
     def volume(self) -> float:
         """Signed enclosed volume (mm³), divergence theorem; positive when outward-oriented."""
-        t = self.triangles
+        if self.n_faces == 0:
+            return 0.0
+        v = np.ascontiguousarray(self.vertices, dtype=np.float64)
         # Centre on the bounding box to keep the sum well conditioned far from the origin.
-        c = 0.5 * (self.vertices.min(axis=0) + self.vertices.max(axis=0)) if self.n_vertices else 0
-        t = t - c
-        return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
+        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        f = np.ascontiguousarray(self.faces, dtype=np.int64)
+        return float(_signed_volume6(v, f, c)) / 6.0
 
     @cached_property
     def edges(self) -> np.ndarray:
@@ -107,3 +110,31 @@ class Mesh:
 
     def __repr__(self) -> str:
         return f"Mesh(vertices={self.n_vertices}, faces={self.n_faces}, name={self.name!r})"
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _signed_volume6(V, F, c):  # pragma: no cover - jitted
+    """Six times the signed volume: sum over faces of det(a - c, b - c, c' - c), without
+    materialising the (m, 3, 3) corners. Fixed ranges summed in order: the same bits on any
+    number of threads."""
+    m = F.shape[0]
+    nchunk = min(m, 256)
+    part = np.zeros(nchunk)
+    for k in prange(nchunk):
+        s = 0.0
+        for f in range(k * m // nchunk, (k + 1) * m // nchunk):
+            a0 = V[F[f, 0], 0] - c[0]
+            a1 = V[F[f, 0], 1] - c[1]
+            a2 = V[F[f, 0], 2] - c[2]
+            b0 = V[F[f, 1], 0] - c[0]
+            b1 = V[F[f, 1], 1] - c[1]
+            b2 = V[F[f, 1], 2] - c[2]
+            d0 = V[F[f, 2], 0] - c[0]
+            d1 = V[F[f, 2], 1] - c[1]
+            d2 = V[F[f, 2], 2] - c[2]
+            s += a0 * (b1 * d2 - b2 * d1) + a1 * (b2 * d0 - b0 * d2) + a2 * (b0 * d1 - b1 * d0)
+        part[k] = s
+    total = 0.0
+    for k in range(nchunk):
+        total += part[k]
+    return total
