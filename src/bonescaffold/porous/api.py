@@ -339,12 +339,18 @@ def make_porous(
         cg = params.cell_grading
         hi = 0.45 * (params.cell_size or (cg.at_bone if cg is not None else 6.0))
         lo = 2.0 * solid.voxel
+        built: dict[float, tuple[LevelSet, int]] = {}  # each trial once, the chosen one kept
+
+        def trial(s: float) -> LevelSet:
+            built[s] = finished(params, s, build)
+            return built[s][0]
+
         size_mm, _, _ = solve_for_porosity(
-            lambda s: finished(params, s, build)[0], solid, params.porosity, lo, hi,
+            trial, solid, params.porosity, lo, hi,
             flange_region=flange_region, size_name=params.size_name,
         )  # fmt: skip
         _check_min_feature(params, size_mm)
-        ls, dropped = finished(params, size_mm, build)
+        ls, dropped = built[size_mm]
     else:
         size_mm = float(getattr(params, params.size_name))
         ls, dropped = finished(params, size_mm, build)

@@ -237,9 +237,13 @@ def solve_for_porosity(
 ) -> tuple[float, LevelSet, float]:
     """Find the thickness/diameter in [lo, hi] whose porosity is ``target`` (0..1).
 
-    Porosity falls as the walls/struts thicken, so bisection converges; returns
-    (parameter, porous level set, achieved porosity). A target out of reach is refused
-    (key ``porosity``) with the reachable range and what would widen it.
+    Porosity falls as the walls/struts thicken, smoothly (linearly for sheets, quadratically
+    for struts), so the root is bracketed from the start and found by the Illinois variant of
+    regula falsi: each step interpolates between the bracket's ends, and an end kept twice in
+    a row has its residual halved, so the bracket shrinks from both sides. It needs a few
+    builds of the pattern where bisection needs eight or more. Returns (parameter, porous
+    level set, achieved porosity). A target out of reach is refused (key ``porosity``) with
+    the reachable range and what would widen it.
     """
     if not 0.0 < target < 1.0:
         raise ParameterError(f"porosity must be between 0 and 1, got {target}")
@@ -254,16 +258,29 @@ def solve_for_porosity(
     if not p_hi <= target <= p_lo:
         raise ParameterError(_out_of_reach(solid, target, p_lo, p_hi, lo, hi, size_name),
                              key="porosity")  # fmt: skip
-    a, b = lo, hi
+    a, fa = lo, p_lo - target  # fa >= 0: too porous at the thin end
+    b, fb = hi, p_hi - target  # fb <= 0
+    kept = 0  # +1: the thin end moved last, -1: the thick end
     for _ in range(max_iter):
         best = min(results, key=lambda x: abs(results[x][1] - target))
-        if abs(results[best][1] - target) <= tol:
+        # (a bracket narrower than a hundredth of a voxel straddles a step of the sample
+        # count: an aligned pattern's porosity moves in steps, no size between does better)
+        if abs(results[best][1] - target) <= tol or b - a <= 0.01 * solid.voxel:
             break
-        m = 0.5 * (a + b)
-        if eval_at(m) > target:
-            a = m
+        m = b - fb * (b - a) / (fb - fa) if fa != fb else 0.5 * (a + b)
+        if not a < m < b:
+            m = 0.5 * (a + b)
+        fm = eval_at(m) - target
+        if fm > 0:
+            a, fa = m, fm
+            if kept == 1:
+                fb *= 0.5
+            kept = 1
         else:
-            b = m
+            b, fb = m, fm
+            if kept == -1:
+                fa *= 0.5
+            kept = -1
     best = min(results, key=lambda x: abs(results[x][1] - target))
     return best, results[best][0], results[best][1]
 
