@@ -109,9 +109,8 @@ class StudioApp:
         self._play: threading.Thread | None = None
         self.last_drawn: float = 0.0  # time.time() when the last meshes were sent
         self.events: list[tuple[float, str]] = []  # (time, what) for benchmarks and tests
-        # the bone first: a page that connects gets the scene before the many controls
-        self._draw_bone()
         self._build_gui()
+        self._draw_bone()
         self._draw_guides()
         self.server.scene.on_click()(self._on_click)
         self.server.on_client_connect(self._on_connect)
@@ -326,12 +325,11 @@ class StudioApp:
             self.show_porous = gui.add_checkbox("porous bodies", True)
             for h in (self.show_bone, self.translucent, self.show_solid, self.show_porous):
                 h.on_update(lambda e: self._redraw_views())
+            budgets = sorted({*DISPLAY_CHOICES, self.studio.display_triangles}, key=_order)
+            self._budgets = {_detail_label(n): n for n in budgets}  # label -> triangles
             self.detail = gui.add_dropdown(
                 "detail drawn",
-                tuple(
-                    _detail_label(n)
-                    for n in sorted({*DISPLAY_CHOICES, self.studio.display_triangles}, key=_order)
-                ),
+                tuple(self._budgets),
                 initial_value=_detail_label(self.studio.display_triangles),
                 hint="the most triangles drawn per mesh; picking and the outputs keep full detail",
             )
@@ -996,18 +994,16 @@ class StudioApp:
     def _draw_bone(self) -> None:
         with self._draw_lock:
             m = self.studio.bone_view
-            built = hasattr(self, "clip_on")  # before the controls exist: their defaults
-            clip = built and self.clip_on.value
-            if clip:
+            if self.clip_on.value:
                 m = self._clipped(m)
             self._nodes["bone"] = self.server.scene.add_mesh_simple(
                 "/bone",
                 m.vertices.astype(np.float32),
                 m.faces.astype(np.uint32),
                 color=BONE_RGB,
-                opacity=0.35 if built and self.translucent.value else None,
-                visible=not built or self.show_bone.value,
-                side="double" if clip else "front",
+                opacity=0.35 if self.translucent.value else None,
+                visible=self.show_bone.value,
+                side="double" if self.clip_on.value else "front",
             )
 
     def _draw_solids(self, prev: Preview) -> None:
@@ -1084,9 +1080,8 @@ class StudioApp:
         return clip_mesh(m, at * normal, normal)
 
     def _on_detail(self, event) -> None:
-        n = _detail_from_label(self.detail.value)
         with self._draw_lock:
-            self.studio.set_display_triangles(n)
+            self.studio.set_display_triangles(self._budgets[self.detail.value])
             self._redraw_views_now()
 
     def _redraw_views(self) -> None:
@@ -1465,13 +1460,6 @@ def _detail_label(n: int) -> str:
     if n == 0:
         return "full"
     return f"≤ {n // 1000} k triangles" if n % 1000 == 0 else f"≤ {n} triangles"
-
-
-def _detail_from_label(label: str) -> int:
-    if label == "full":
-        return 0
-    n = int(label.split()[1])
-    return n * 1000 if " k " in label else n
 
 
 def _order(n: int) -> float:
