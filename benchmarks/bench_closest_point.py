@@ -59,7 +59,7 @@ def main() -> None:
 
             def old(mesh=mesh, offset=offset, shape=shape, band=band, h=h):
                 return mesh_to_volume._distance_and_sign(
-                    mesh.vertices, mesh.faces, offset, shape, h, band, with_sign=False
+                    mesh.vertices, mesh.faces, offset, shape, h, band, False, "raster"
                 )
 
             def new(mesh=mesh, offset=offset, shape=shape, band=band, h=h):

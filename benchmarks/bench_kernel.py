@@ -4,16 +4,25 @@ Ours vs OpenVDB 10 (Debian's ``vdb_tool``, same meshes, same voxel and band, its
 ``-verbose`` timings, so file reading is excluded on both sides). Each voxel size runs in a
 fresh process so that the peak memory (max RSS) is that size's own.
 
+Then the whole-process round trip, as a user runs it: ``bonescaffold remesh`` (read, mesh →
+level set, level set → mesh, the exact printability check, write) against ``vdb_tool -read
+-mesh2ls -ls2mesh -write`` (no check), each a fresh process, alternating, wall-clock medians
+and each process's own peak memory. ``vdb_tool`` comes from Debian's ``libopenvdb-tools``,
+installed here when missing (as root, or with password-less sudo).
+
     .venv/bin/python benchmarks/bench_kernel.py [--voxels 0.4 0.3 0.2]
+        [--round-trip-voxels 0.2] [--adaptivity 0 0.5] [--repeats 5] [--round-trip-only]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -116,6 +125,73 @@ def run_openvdb(voxel: float, mesh_a: Path, mesh_b: Path) -> dict | None:
     }
 
 
+def ensure_vdb_tool() -> str | None:
+    """The path of ``vdb_tool``, installing Debian's ``libopenvdb-tools`` if it is missing."""
+    exe = shutil.which("vdb_tool")
+    if exe is not None or shutil.which("apt-get") is None:
+        return exe
+    sudo = [] if os.geteuid() == 0 else ["sudo", "-n"]
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    install = ["apt-get", "install", "-y", "-q", "libopenvdb-tools"]
+    for cmd in (["apt-get", "update", "-q"], install):
+        if subprocess.run(sudo + cmd, capture_output=True, env=env).returncode != 0:
+            return None
+    return shutil.which("vdb_tool")
+
+
+def _timed_process(cmd: list[str]) -> tuple[float, float]:
+    """Wall-clock seconds and peak memory (MB, max RSS) of one process; it must succeed."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(p.pid, 0)
+    wall = time.perf_counter() - t0
+    p.returncode = os.waitstatus_to_exitcode(status)
+    err = p.stderr.read().decode(errors="replace") if p.stderr else ""
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({p.returncode}): {err[-400:]}")
+    return wall, usage.ru_maxrss / 1024
+
+
+def round_trip(src: Path, voxel: float, adaptivity: float, repeats: int, vdb: str | None):
+    """Medians (seconds, MB) of the whole-process remesh, ours and OpenVDB's, alternating."""
+    out = src.with_name(f"rt_{voxel}_{adaptivity}")
+    ours = [
+        str(Path(sys.executable).with_name("bonescaffold")), "-q", "remesh", str(src),
+        f"{out}_ours.stl", "--voxel", str(voxel), "--adaptivity", str(adaptivity),
+    ]  # fmt: skip
+    theirs = [
+        vdb or "vdb_tool", "-read", str(src), "-mesh2ls", f"voxel={voxel}", "width=3",
+        "-ls2mesh", f"adapt={adaptivity}", "-write", f"{out}_vdb.stl",
+    ]  # fmt: skip
+    runs: dict[str, list[tuple[float, float]]] = {"ours": [], "openvdb": []}
+    _timed_process(ours)  # a first run loads the kernels' cache from disk into the page cache
+    for _ in range(repeats):
+        runs["ours"].append(_timed_process(ours))
+        if vdb:
+            runs["openvdb"].append(_timed_process(theirs))
+    return {
+        k: (statistics.median(t for t, _ in v), max(m for _, m in v)) if v else None
+        for k, v in runs.items()
+    }
+
+
+def print_round_trips(src: Path, voxels, adaptivities, repeats: int) -> None:
+    vdb = ensure_vdb_tool()
+    print(
+        f"\nWhole-process remesh of the phantom, read to written file, median of {repeats} "
+        f"alternating runs (OpenVDB: {vdb or 'absent'})\n"
+    )
+    print("| voxel | adaptivity | ours (s) | OpenVDB (s) | ours / OpenVDB | ours peak MB | "
+          "OpenVDB peak MB |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for h in voxels:
+        for a in adaptivities:
+            r = round_trip(src, h, a, repeats, vdb)
+            (to, mo), theirs = r["ours"], r["openvdb"]
+            tv, mv = theirs if theirs else (float("nan"), float("nan"))
+            print(f"| {h} | {a} | {to:.2f} | {tv:.2f} | {to / tv:.2f} | {mo:.0f} | {mv:.0f} |")
+
+
 def one(voxel: float, mesh_a: Path, mesh_b: Path) -> None:
     print(
         json.dumps(
@@ -127,6 +203,10 @@ def one(voxel: float, mesh_a: Path, mesh_b: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.4, 0.3, 0.2])
+    ap.add_argument("--round-trip-voxels", type=float, nargs="+", default=[0.2])
+    ap.add_argument("--adaptivity", type=float, nargs="+", default=[0.0, 0.5])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--round-trip-only", action="store_true")
     ap.add_argument("--one", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--meshes", nargs=2, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -142,7 +222,12 @@ def main() -> None:
     a, b = tmp / "phantom.stl", tmp / "phantom_shifted.stl"
     write_stl(m, a)
     write_stl(Mesh(m.vertices + [4.0, 3.0, 20.0], m.faces), b)
+    ensure_vdb_tool()
     print(f"phantom mesh: {m.n_faces:,} triangles; OpenVDB: {shutil.which('vdb_tool') or 'absent'}")
+    if args.round_trip_only:
+        print_round_trips(a, args.round_trip_voxels, args.adaptivity, args.repeats)
+        shutil.rmtree(tmp)
+        return
     rows = []
     for h in args.voxels:
         p = subprocess.run(
@@ -173,6 +258,7 @@ def main() -> None:
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for row in rows:
         print(fmt.format(*row))
+    print_round_trips(a, args.round_trip_voxels, args.adaptivity, args.repeats)
     shutil.rmtree(tmp)
 
 

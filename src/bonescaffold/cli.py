@@ -8,12 +8,16 @@ Outputs are written atomically and never over an input.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import json
+import os
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NoReturn
 
 from . import __version__
 from .app.display import DISPLAY_TRIANGLES
@@ -459,15 +463,16 @@ def cmd_study(args: argparse.Namespace) -> int:
         raise ParameterError(f"unexpected argument {args.path!r} (study STUDY.toml --out DIR)")
     if args.out is None:
         raise ParameterError("bonescaffold study STUDY.toml: --out DIR is required")
-    if args.retries < 0:
+    if args.retries is not None and args.retries < 0:
         raise ParameterError(f"--retries must be at least 0, got {args.retries}")
-    from .workflow.study import load_study, run_study
+    from .workflow.study import DEFAULT_RETRIES, load_study, run_study
 
     study = load_study(args.target, voxel=args.voxel)
     with _design_bar(getattr(args, "quiet", False)) as on_progress:
         res = run_study(
             study, args.out, scheduler=args.scheduler, workers=args.workers,
-            cache=not args.no_cache, cache_dir=args.cache_dir, retries=args.retries,
+            cache=not args.no_cache, cache_dir=args.cache_dir,
+            retries=DEFAULT_RETRIES if args.retries is None else args.retries,
             on_progress=on_progress,
         )  # fmt: skip
     out = Path(args.out)
@@ -485,8 +490,6 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def add_study_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``study`` (and ``study init``) to the ``bonescaffold`` command's subparsers."""
-    from .workflow.study import DEFAULT_RETRIES
-
     s = subparsers.add_parser(
         "study",
         help="run a design study (cases × configurations) on Dask; `study init` writes one",
@@ -529,9 +532,9 @@ def add_study_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument(
         "--retries",
         type=int,
-        default=DEFAULT_RETRIES,
+        default=None,
         metavar="N",
-        help="Dask retries of a task that crashed (not of a refusal)",
+        help="Dask retries of a task that crashed (not of a refusal; default 2)",
     )
     s.add_argument("--force", action="store_true", help="with init: overwrite the file")
     s.set_defaults(func=cmd_study)
@@ -571,7 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--units", default="mm", choices=["mm", "cm", "m", "in"])
     s.set_defaults(func=cmd_remesh)
 
-    from .porous.api import ARCHITECTURES
+    from .porous.names import ARCHITECTURES
 
     s = sub.add_parser("porous", help="solid scaffold mesh -> porous scaffold mesh")
     s.add_argument("solid", type=Path, help="closed solid scaffold mesh")
@@ -705,5 +708,25 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> NoReturn:
+    """The ``bonescaffold`` console script: :func:`main`, then a quick exit.
+
+    Once ``main`` has returned, every output is written, synced and closed (the atomic
+    writers see to it), and what is left of the process's exit is the interpreter's
+    teardown, which disposes of the JIT's compiled code one object at a time: a tenth of a
+    second on every command. So, when no other Python thread is alive (whose work an
+    immediate exit could cut short), the exit handlers libraries registered are run, the
+    streams flushed and the process ends at once. ``SystemExit`` from the argument parser
+    (``--help``, usage errors) and any uncaught exception leave the normal way.
+    """
+    code = main()
+    if threading.active_count() == 1:
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

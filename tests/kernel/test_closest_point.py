@@ -616,7 +616,7 @@ def test_agrees_with_the_old_rasteriser(mesh, voxel, band):
     v, f = CLOSED[mesh]()
     off, shape = _box_around(v, voxel, band)
     new = band_distance(v, f, off, shape, voxel, band)
-    old = MV._distance_and_sign(v, f, off, shape, voxel, band, with_sign=False)
+    old = MV._distance_and_sign(v, f, off, shape, voxel, band, False, "raster")
     assert old.shape == new.shape and (new < band).sum() > 100
     assert np.abs(new.astype(np.float64) - old).max() <= 1e-6
 

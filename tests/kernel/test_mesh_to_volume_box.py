@@ -199,7 +199,7 @@ def test_soup_far_regions_cut_by_the_box_would_change_signs_so_the_whole_box_dec
     offset, shape = whole.offset + 14, (29, 29, 29)
     _assert_bit_identical(mesh_to_levelset(mesh, h, box=(offset, shape)), whole, offset, shape)
     # what a box-local far-region step would give
-    v, f = m2v._clean_for_sign(mesh)
+    v, f, _ = m2v._clean_for_sign(mesh)
     local, weak, abstained, weak_far = m2v._raster(
         v, f, whole.offset, whole.shape, np.full(3, 14), shape, h, band, with_sign=True
     )

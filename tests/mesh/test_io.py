@@ -694,3 +694,34 @@ def test_damaged_files_only_ever_raise_input_error(tmp_path):
                 read_mesh(p)
             except InputError as err:
                 assert "\n" not in str(err) and str(err).startswith(str(p))
+
+
+def _stl_records_reference(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    """Binary STL records by plain NumPy: float32 corners, the float64 normal of the rounded
+    corners (``numpy.cross`` and ``numpy.linalg.norm``), zero where degenerate."""
+    corners = vertices[faces].astype(np.float32)
+    c = corners.astype(np.float64)
+    n = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    np.divide(n, length, out=n, where=length > 0)
+    n[length[:, 0] == 0] = 0.0
+    rec = np.zeros(len(faces), dtype=xstl._STL_RECORD)
+    rec["normal"] = n
+    rec["corners"] = corners
+    return rec.tobytes()
+
+
+@pytest.mark.parametrize("scale", [1e-4, 1.0, 1e3])
+def test_stl_records_are_numpys_bit_for_bit(scale):
+    """The parallel record writer gives exactly the bytes of the NumPy formulation, over
+    random triangles of every size and orientation, degenerate ones included."""
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(500, 3)) * scale * rng.choice([1e-3, 1.0, 1e2], size=(500, 1))
+    f = rng.integers(0, 500, size=(20_000, 3))
+    f[:50, 1] = f[:50, 0]  # repeated corner: zero normal
+    v[1] = v[0] * (1 + 1e-12)  # equal after float32 rounding
+    f[50:60] = [0, 1, 2]
+    got = xstl._stl_records(v, f).tobytes()
+    assert got == _stl_records_reference(v, f)
+    normals = np.frombuffer(got, dtype=xstl._STL_RECORD)["normal"]
+    assert np.all(normals[:60] == 0) and (np.abs(normals[60:]).sum(axis=1) > 0).mean() > 0.99

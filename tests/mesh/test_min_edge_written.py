@@ -191,14 +191,31 @@ def test_float32_rounding_bound():
         assert moved.max() <= r / np.sqrt(3) / 2
 
 
-def test_kernel_and_writer_measure_alike():
+def _shortest_edge_reference(v: np.ndarray, f: np.ndarray, float32: bool) -> float:
+    """The shortest edge by plain NumPy: corners (rounded to float32 if asked) widened to
+    float64, differences squared and summed x, y, z."""
+    c = (v.astype(np.float32) if float32 else v).astype(np.float64)[f]
+    d = c - c[:, [1, 2, 0]]
+    sq = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    return float(np.sqrt(sq.min()))
+
+
+def test_shortest_edge_is_exact_after_rounding_and_not():
+    """The kernel's floor and the writers' floor are one measurement, equal bit for bit to a
+    plain NumPy one, on a mesh whose edges sit at the floor, shifted so that float32 rounding
+    changes them."""
     ls = adversarial_at(FAR[1], n=12, seed=2)
     v, f = v2m.contour(ls.values, ls.offset, ls.voxel, ls.band, 0.0, v2m.delta_for(MIN_EDGE))
     rng = np.random.default_rng(0)
+    rounded_differs = False
     for shift in [0.0, *rng.uniform(-3, 3, (5, 3))]:
         vv = v + shift
-        assert v2m.shortest_edge_f32(vv, f) == mio.shortest_edge(vv, f, float32=True)
-    assert v2m.shortest_edge_f32(v, f[:0]) == mio.shortest_edge(v, f[:0]) == np.inf
+        got = {r32: mio.shortest_edge(vv, f, float32=r32) for r32 in (True, False)}
+        for r32, short in got.items():
+            assert short == _shortest_edge_reference(vv, f, r32)
+        rounded_differs |= got[True] != got[False]
+    assert rounded_differs  # the rounding does change the shortest edge
+    assert mio.shortest_edge(v, f[:0]) == mio.shortest_edge(v, f[:0], float32=True) == np.inf
 
 
 # ---------------------------------------------------------------------------------------------

@@ -179,8 +179,12 @@ def _orient_components(m, adj_ptr, adj_face, adj_flip, areas):  # pragma: no cov
     return flip
 
 
-def _orient_consistently(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Flip faces so that every manifold edge is traversed once in each direction."""
+def _orient_consistently(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Flip faces so that every manifold edge is traversed once in each direction.
+
+    Also returns whether the result is closed: every edge manifold and traversed once in each
+    direction. Then the winding number is defined everywhere and the count along any one axis
+    is exact, so the three axes cannot disagree (off the surface)."""
     m = len(faces)
     nxt = np.roll(faces, -1, axis=1)
     frm, to = faces.reshape(-1), nxt.reshape(-1)
@@ -196,8 +200,9 @@ def _orient_consistently(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     p = np.flatnonzero(pair)
     h1, h2 = order[p], order[p + 1]
     rel = frm[h1] == frm[h2]  # same direction: one of the two faces must flip
+    all_paired = 2 * len(p) == len(key)
     if not rel.any():
-        return faces
+        return faces, all_paired
     f1, f2 = h1 // 3, h2 // 3
     src = np.concatenate([f1, f2])
     dst = np.concatenate([f2, f1])
@@ -210,16 +215,20 @@ def _orient_consistently(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     flip = _orient_components(m, adj_ptr, dst[o], rr[o], areas)
     out = faces.copy()
     out[flip] = out[flip][:, [0, 2, 1]]
-    return out
+    consistent = not np.any(rel ^ flip[f1] ^ flip[f2])  # no Möbius-like conflict left
+    return out, bool(all_paired and consistent)
 
 
-def _clean_for_sign(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+def _clean_for_sign(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Welded, merged and oriented triangles for the sign, and whether they are closed (see
+    :func:`_orient_consistently`)."""
     v, f = _weld(mesh.vertices, mesh.faces)
+    closed = False
     if len(f):
         f = _merge_duplicate_faces(f, len(v))
     if len(f):
-        f = _orient_consistently(v, f)
-    return v, np.ascontiguousarray(f, dtype=np.int64)
+        f, closed = _orient_consistently(v, f)
+    return v, np.ascontiguousarray(f, dtype=np.int64), closed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -479,9 +488,12 @@ def _crossings_triangle(
 
 @njit(cache=True, nogil=True, parallel=True)
 def _rasterise(
-    V, F, bounds, ptr, tris, frame, lo, shape, b, dist, wind, over_x, over_y, over_z, with_sign
-):  # pragma: no cover - jitted
-    """All triangles of every slab: distance, and (with_sign) the crossings of the 3 axes.
+    V, F, bounds, ptr, tris, frame, lo, shape, b, dist, wind, over_x, over_y, over_z,
+    with_distance, with_sign, all_axes,
+):  # fmt: skip  # pragma: no cover - jitted
+    """All triangles of every slab: (with_distance) the squared distance, and (with_sign) the
+    crossings along z, and along x and y too if ``all_axes`` (``wind`` has a row per axis
+    counted, z last).
 
     ``V`` is in the index units of the frame (``frame`` samples per axis, the box the
     distance loop pads its columns in); the arrays hold the box of ``shape`` samples starting
@@ -507,18 +519,20 @@ def _rasterise(
             # the column range on the frame: the padding of the distance loop depends on it
             lo2 = max(math.ceil(min(az, bz, cz) - b), 0)
             hi2 = min(math.floor(max(az, bz, cz) + b), frame[2] - 1)
-            if lo0 <= hi0 and lo1 <= hi1 and max(lo2, l2) <= min(hi2, h2):
+            if with_distance and lo0 <= hi0 and lo1 <= hi1 and max(lo2, l2) <= min(hi2, h2):
                 _distance_triangle(dist, ax, ay, az, bx, by, bz, cx, cy, cz,
                                    lo0, hi0, lo1, hi1, lo2, hi2, s0, s1, frame[2], b,
                                    l0, l1, l2, h2)  # fmt: skip
-            if with_sign:
+            if with_sign and all_axes:
                 _crossings_triangle(wind[0], over_x, ay, az, ax, by, bz, bx, cy, cz, cx,
                                     ia, ib, ic, l1, h1, l2, h2, i0, i1,
                                     l1, l2, l0, n0, s1, s2, s0, n2, 1)  # fmt: skip
                 _crossings_triangle(wind[1], over_y, az, ax, ay, bz, bx, by, cz, cx, cy,
                                     ia, ib, ic, l2, h2, i0, i1, l1, h1,
                                     l2, l0, l1, n1, s2, s0, s1, 1, n2)  # fmt: skip
-                _crossings_triangle(wind[2], over_z, ax, ay, az, bx, by, bz, cx, cy, cz,
+            if with_sign:
+                _crossings_triangle(wind[wind.shape[0] - 1], over_z,
+                                    ax, ay, az, bx, by, bz, cx, cy, cz,
                                     ia, ib, ic, i0, i1, l1, h1, l2, h2,
                                     l0, l1, l2, n2, s0, s1, s2, n1, 1)  # fmt: skip
 
@@ -550,29 +564,32 @@ def _count_weak_far(weak, values, band):  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _finish(dist, wx, wy, wz, over_x, over_y, over_z, bb, h, band, with_sign):  # pragma: no cover
+def _finish(
+    dist, wx, wy, wz, over_x, over_y, over_z, bb, h, band, with_sign, all_axes
+):  # pragma: no cover - jitted
     """Squared distance in voxels → mm, clamped to the band (exactly the band where no
     triangle lowered it below ``bb``, the band² it was initialised to), signed by the vote of
-    three axes; in place in ``dist``.
+    three axes (``all_axes``) or by the z axis alone (a closed mesh); in place in ``dist``.
 
     A ray whose total winding is not zero passed through a hole (or an unrepairable edge): it
     abstains. The total is the cumulative sum at the box's far end plus the ray's crossings
     beyond the box (``over_*``, zero when the box is the mesh's). The majority of the remaining
     axes decides; a tie falls back to all three. Returns the number of samples that had at
     least one ray abstain; ``wz`` is overwritten with 1 where the vote was not three valid,
-    unanimous axes (a weak vote).
+    unanimous axes (a weak vote). With the z axis alone, a z ray that does not close counts its
+    samples as abstaining (the caller then votes with all three axes) and ``wz`` is set to 0.
     """
     nx, ny, nz = dist.shape
     abstained = np.zeros(nx, np.int64)
     # validity of the x rays (int8 sums wrap: compared modulo 256 like the cumulative sums)
     valid_x = np.ones((ny, nz), np.bool_)
-    if with_sign:
+    if with_sign and all_axes:
         for j in prange(ny):
             for k in range(nz):
                 valid_x[j, k] = ((np.int64(wx[nx - 1, j, k]) + over_x[j, k]) & 255) == 0
     for i in prange(nx):
         valid_y = np.ones(nz, np.bool_)
-        if with_sign:
+        if with_sign and all_axes:
             for j in range(1, ny):  # cumulative sum along y within this x-plane
                 for k in range(nz):
                     wy[i, j, k] += wy[i, j - 1, k]
@@ -587,6 +604,15 @@ def _finish(dist, wx, wy, wz, over_x, over_y, over_z, bb, h, band, with_sign):  
                 for k in range(nz):
                     total_z += wz[i, j, k]
             vz = total_z == 0
+            if with_sign and not all_axes:
+                n_abstained += 0 if vz else nz
+                for k in range(nz):
+                    q = dist[i, j, k]
+                    d = band if q >= bb else min(math.sqrt(q) * h, band)
+                    inside_z += wz[i, j, k]
+                    dist[i, j, k] = -d if inside_z != 0 else d
+                    wz[i, j, k] = 0
+                continue
             for k in range(nz):
                 q = dist[i, j, k]
                 d = band if q >= bb else min(math.sqrt(q) * h, band)
@@ -649,17 +675,32 @@ def _raster(
     voxel: float,
     band: float,
     with_sign: bool,
+    distance: str = "transform",
+    closed: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Distance (mm, clamped to the band), signed by the vote if ``with_sign``, on the sub-box
     of ``shape`` samples starting at index ``lo`` of the frame box (offset, frame).
 
-    Works in the frame's index units (vertices as ``x / voxel - offset``: the frame fixes the
-    float arithmetic, so a sample's value does not depend on the sub-box it is computed in),
-    keeps squared distances in float32 (relative error 3e-8 in the distance) and writes the
-    result in place of them. Returns the values, the weak-vote mask (see :func:`_finish`),
-    the number of samples with an abstaining ray and, on a strict sub-box, the number of far
-    samples with a weak vote (0 on the frame itself). No far-region step.
+    ``distance``: "transform", the closest-point transform
+    (:func:`bonescaffold.kernel.closest_point.band_distance`, which visits each band sample a
+    few times), or "raster", every triangle's band rasterised (each sample visited by the ~80
+    triangles within a band of it; the independent reference the tests compare the transform
+    with). Both are exact and independent of the sub-box: the transform works in the world
+    lattice's index units, the raster in the frame's (vertices as ``x / voxel - offset``, the
+    frame fixing the float arithmetic). The crossings are counted in the frame's units.
+    Squared distances are kept in float32 (relative error 3e-8 in the distance) and the result
+    is written in place of them. Returns the values, the weak-vote mask (see
+    :func:`_finish`), the number of samples with an abstaining ray and, on a strict sub-box,
+    the number of far samples with a weak vote (0 on the frame itself). No far-region step.
+
+    ``closed``: the triangles are closed and consistently oriented (:func:`_clean_for_sign`),
+    so the winding number along z alone is exact and the sign is counted along z only (the
+    vote of three axes would agree with it everywhere off the surface). Should a z ray not
+    close all the same, the sign is counted again along all three axes.
     """
+    if distance not in ("transform", "raster"):
+        raise ValueError(f"distance must be 'transform' or 'raster', got {distance!r}")
+    rasterised = distance == "raster"
     V = np.ascontiguousarray(vertices / voxel - np.asarray(offset, dtype=np.float64))
     F = np.ascontiguousarray(faces, dtype=np.int64)
     b = band / voxel
@@ -683,26 +724,51 @@ def _raster(
         hit |= meets.sum(axis=1) >= 2
     bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
     tris = np.flatnonzero(hit)[tris]
-    dist = np.full(int(np.prod(shp)), b * b, dtype=np.float32)
+    if rasterised:
+        dist = np.full(int(np.prod(shp)), b * b, dtype=np.float32)
+    else:  # the band² beyond the band, as the raster initialises it
+        box = np.asarray(offset, dtype=np.int64) + lo
+        dist = band_distance(vertices, faces, box, tuple(shp), voxel, band, squared=True)
+    all_axes = with_sign and not closed
+    none = np.zeros((1, 1), dtype=np.int8)
     if with_sign:
-        wind = np.zeros((3, dist.size), dtype=np.int8)
+        wind = np.zeros((3 if all_axes else 1, dist.size), dtype=np.int8)
         # per ray: the crossings beyond the box's high end (their sum completes the total)
-        over = [np.zeros((shp[p], shp[q]), dtype=np.int8) for p, q in ((1, 2), (0, 2), (0, 1))]
+        over = [
+            np.zeros((shp[p], shp[q]), dtype=np.int8) if all_axes or p == 0 and q == 1 else none
+            for p, q in ((1, 2), (0, 2), (0, 1))
+        ]
     else:
-        wind = np.zeros((3, 1), dtype=np.int8)
-        over = [np.zeros((1, 1), dtype=np.int8)] * 3
+        wind = np.zeros((1, 1), dtype=np.int8)
+        over = [none] * 3
     frm = np.asarray(frame, dtype=np.int64)
-    _rasterise(V, F, bounds, ptr, tris, frm, lo, shp, b, dist, wind,
-               *(o.reshape(-1) for o in over), with_sign)  # fmt: skip
+    if rasterised or with_sign:
+        _rasterise(V, F, bounds, ptr, tris, frm, lo, shp, b, dist, wind,
+                   *(o.reshape(-1) for o in over), rasterised, with_sign, all_axes)  # fmt: skip
     dist = dist.reshape(shape)
-    if with_sign:
+    wx = wy = wz = np.zeros((1, 1, 1), dtype=np.int8)
+    if all_axes:
         wx, wy, wz = (w.reshape(shape) for w in wind)
         _sum_along_x(wx)
-    else:
-        wx = wy = wz = np.zeros((1, 1, 1), dtype=np.int8)
+    elif with_sign:
+        wz = wind[0].reshape(shape)
     abstained = _finish(
-        dist, wx, wy, wz, *over, np.float32(b * b), float(voxel), np.float32(band), with_sign
+        dist,
+        wx,
+        wy,
+        wz,
+        *over,
+        np.float32(b * b),
+        float(voxel),
+        np.float32(band),
+        with_sign,
+        all_axes,
     )
+    if with_sign and closed and abstained:  # not a closed mesh after all: vote
+        del dist, wind, wx, wy, wz
+        return _raster(
+            vertices, faces, offset, frame, lo, shape, voxel, band, True, distance, False
+        )
     weak_far = 0
     if with_sign and (np.any(lo != 0) or np.any(shp != frm)):  # a strict sub-box
         weak_far = _count_weak_far(wz, dist, np.float32(band))
@@ -717,11 +783,24 @@ def _distance_and_sign(
     voxel: float,
     band: float,
     with_sign: bool,
+    distance: str = "transform",
+    closed: bool = False,
 ) -> np.ndarray:
     """Distance (mm, clamped to the band) on the box (offset, shape), signed if ``with_sign``,
-    with the far-region step when some ray abstained."""
+    with the far-region step when some ray abstained; ``distance`` and ``closed`` as in
+    :func:`_raster`."""
     dist, weak, abstained, _ = _raster(
-        vertices, faces, offset, shape, np.zeros(3, np.int64), shape, voxel, band, with_sign
+        vertices,
+        faces,
+        offset,
+        shape,
+        np.zeros(3, np.int64),
+        shape,
+        voxel,
+        band,
+        with_sign,
+        distance,
+        closed,
     )
     if abstained:  # the mesh has holes: let the far regions outvote streaks of wrong signs
         _settle_far_regions(dist, weak, band)
@@ -869,7 +948,7 @@ def mesh_to_levelset(
     voxel, band = _validate(mesh, voxel, band, path)
     if box is not None:
         box_offset, box_shape = _validate_box(box, path)
-    v, f = _clean_for_sign(mesh)
+    v, f, closed = _clean_for_sign(mesh)
     if len(f) == 0:
         raise InputError("every triangle of the mesh is degenerate or cancelled", path)
     used = np.zeros(len(v), dtype=bool)
@@ -878,7 +957,7 @@ def mesh_to_levelset(
     offset, shape = index_box(used.min(axis=0), used.max(axis=0), voxel, pad_mm=band + voxel)
     if box is None:
         _check_memory(shape, path)
-        values = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+        values = _distance_and_sign(v, f, offset, shape, voxel, band, True, closed=closed)
         return LevelSet(values, offset, voxel, band)
 
     _check_memory(box_shape, path)
@@ -889,10 +968,10 @@ def mesh_to_levelset(
         return LevelSet(np.full(box_shape, band, dtype=np.float32), box_offset, voxel, band)
     part = tuple(int(s) for s in hi - lo)
     if np.array_equal(lo, offset) and np.array_equal(hi, end):
-        values = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+        values = _distance_and_sign(v, f, offset, shape, voxel, band, True, closed=closed)
     else:
         values, _, _, weak_far = _raster(
-            v, f, offset, shape, lo - offset, part, voxel, band, with_sign=True
+            v, f, offset, shape, lo - offset, part, voxel, band, True, closed=closed
         )
         if weak_far:  # their sign depends on far regions beyond the box: compute them whole
             del values
@@ -904,7 +983,7 @@ def mesh_to_levelset(
                     f"whole mesh's grid: {err}",
                     path,
                 ) from None
-            whole = _distance_and_sign(v, f, offset, shape, voxel, band, with_sign=True)
+            whole = _distance_and_sign(v, f, offset, shape, voxel, band, True, closed=closed)
             sl = tuple(slice(a, b) for a, b in zip(lo - offset, hi - offset, strict=True))
             values = whole[sl].copy()  # so that the whole grid is freed
             del whole

@@ -65,8 +65,8 @@ changes an edge by at most ``r = sqrt(3) * ulp(M)`` (:func:`float32_rounding`). 
 ``min_edge = 0.001`` the 1e-6 margin above covers that only within ~0.008 mm of the origin,
 yet most meshes clear the floor after rounding anyway, and widening ``delta`` for all of them
 would move a few vertices of nearly every mesh. So the mesh is first built as above and
-measured after float32 rounding (:func:`shortest_edge_f32`, bit for bit
-:func:`bonescaffold.mesh.io.shortest_edge`, which the writers use): if it clears ``min_edge``
+measured after float32 rounding (:func:`bonescaffold.mesh.stored.shortest_edge`, which the
+writers use): if it clears ``min_edge``
 it is returned as is; if not, it is contoured again with
 ``delta = (min_edge + r) / sqrt(2) * (1 + 1e-6)``, whose edges are at least ``min_edge + r``
 long in float64 by the argument above, hence at least ``min_edge`` after rounding. Likewise
@@ -87,6 +87,7 @@ import numpy as np
 
 from ..errors import BonescaffoldError, ParameterError
 from ..mesh.core import Mesh
+from ..mesh.stored import shortest_edge
 from .decimate import decimate
 from .levelset import LevelSet
 
@@ -644,39 +645,9 @@ def float32_rounding(ls: LevelSet) -> float:
     return math.sqrt(3.0) * math.ldexp(1.0, e - 24)
 
 
-@nb.njit(cache=True, error_model="numpy", parallel=True)
-def _shortest_edge2_f32(verts, faces, n_chunks):  # pragma: no cover - jitted
-    """Squared shortest edge of ``faces`` with the vertices rounded to float32, per chunk of
-    faces; the same float64 operations in the same order as :func:`mesh.io.shortest_edge`."""
-    m = faces.shape[0]
-    step = (m + n_chunks - 1) // n_chunks
-    out = np.full(n_chunks, np.inf)
-    for c in nb.prange(n_chunks):
-        best = np.inf
-        for t in range(c * step, min(m, (c + 1) * step)):
-            for e in range(3):
-                a, b = faces[t, e], faces[t, (e + 1) % 3]
-                s = 0.0
-                for k in range(3):
-                    d = np.float64(np.float32(verts[a, k])) - np.float64(np.float32(verts[b, k]))
-                    s += d * d
-                best = min(best, s)
-        out[c] = best
-    return out
-
-
-def shortest_edge_f32(verts: np.ndarray, faces: np.ndarray) -> float:
-    """Shortest edge (mm) after float32 rounding: :func:`bonescaffold.mesh.io.shortest_edge`
-    with ``float32=True`` (bit for bit), in parallel and without temporaries."""
-    if len(faces) == 0:
-        return float("inf")
-    n_chunks = max(1, min(64, len(faces) // 4096))
-    return float(np.sqrt(_shortest_edge2_f32(verts, faces, n_chunks).min()))
-
-
 def _assert_floor(verts: np.ndarray, faces: np.ndarray, min_edge: float) -> None:
     """The widened margins guarantee the floor after float32 rounding; verify it anyway."""
-    short = shortest_edge_f32(verts, faces)
+    short = shortest_edge(verts, faces, float32=True)
     if short < min_edge:  # pragma: no cover - excluded by the argument in the module docstring
         raise BonescaffoldError(
             f"internal error: shortest edge {short:.6g} mm after float32 rounding is below "
@@ -731,7 +702,7 @@ def levelset_to_mesh(
     verts, faces = contour(ls.values, ls.offset, h, ls.band, iso, delta)
     if len(faces) == 0:
         raise ParameterError("the level set is empty: nothing to mesh")
-    if shortest_edge_f32(verts, faces) < min_edge:
+    if shortest_edge(verts, faces, float32=True) < min_edge:
         # float32 rounding (what the STL stores) ate the margin: contour again with delta
         # widened by the most rounding can take off an edge (module docstring)
         rounding = float32_rounding(ls)
@@ -747,7 +718,7 @@ def levelset_to_mesh(
     if adaptivity > 0.0:
         kw = {"adaptivity": adaptivity, "min_edge": min_edge, "iso": iso}
         dv, df = decimate(verts, faces, ls, **kw)
-        if shortest_edge_f32(dv, df) < min_edge:  # the same for the new edges
+        if shortest_edge(dv, df, float32=True) < min_edge:  # the same for the new edges
             dv, df = decimate(verts, faces, ls, rounding=float32_rounding(ls), **kw)
             _assert_floor(dv, df, min_edge)
         return Mesh(dv, df)

@@ -148,7 +148,9 @@ def _validate(vertices: np.ndarray, faces: np.ndarray, path: Path) -> None:
 
 def _check_not_metres(vertices: np.ndarray, faces: np.ndarray, path: Path) -> None:
     """A bone under 1 mm long is a file written in metres (or a broken one)."""
-    used = vertices[faces.ravel()]
+    referenced = np.zeros(len(vertices), dtype=bool)
+    referenced[faces.ravel()] = True
+    used = vertices if referenced.all() else vertices[referenced]
     with np.errstate(over="ignore"):  # +-1e308 coordinates: an infinite extent is not small
         extent = float((used.max(axis=0) - used.min(axis=0)).max())
     if extent == 0.0:

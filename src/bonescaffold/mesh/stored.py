@@ -8,10 +8,11 @@ Conventions: millimetres; an edge is measured in float64 between the stored coor
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from ..errors import BonescaffoldError
 from .core import Mesh
-from .exchange.common import CHUNK, PathLike
+from .exchange.common import PathLike
 
 #: shortest edge (mm) :func:`write_mesh` lets into a file by default (the paper's 0.001 mm)
 MIN_EDGE_MM = 1e-3
@@ -55,38 +56,38 @@ def shortest_edge(vertices: np.ndarray, faces: np.ndarray, *, float32: bool = Fa
     """Length (mm) of the shortest edge of ``faces`` over ``vertices``; inf without faces.
 
     ``float32``: measure the vertices rounded to float32 (as a binary STL stores them). The
-    lengths are computed in float64 either way. Vectorised per coordinate over blocks of
-    faces (bounded memory).
+    lengths are computed in float64 either way, in parallel and without temporaries.
     """
-    return _shortest_edges(vertices, faces, (float32,))[0]
+    if len(faces) == 0:
+        return float("inf")
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    n_chunks = max(1, min(64, len(f) // 4096))
+    return float(np.sqrt(_shortest_edge2(v, f, n_chunks, bool(float32)).min()))
 
 
-def _shortest_edges(
-    vertices: np.ndarray, faces: np.ndarray, float32_views: tuple[bool, ...]
-) -> list[float]:
-    """:func:`shortest_edge` for several views (float32-rounded or not) in one pass."""
-    v = np.asarray(vertices, dtype=np.float64)
-    # per view its coordinate columns as stored; float32 ones are gathered as float32 (half the
-    # memory traffic) and widened exactly
-    views = [
-        [v[:, k].astype(np.float32) if r32 else np.ascontiguousarray(v[:, k]) for k in range(3)]
-        for r32 in float32_views
-    ]
-    best = [np.inf] * len(views)
-    for s in range(0, len(faces), CHUNK):
-        f = faces[s : s + CHUNK]
-        idx = (f[:, 0], f[:, 1], f[:, 2])
-        d = np.empty(len(f))
-        for n, cols in enumerate(views):
-            sq = np.zeros((3, len(f)))  # squared length of edges 01, 12, 20
-            for x in cols:  # one coordinate at a time: small gathers, no (m, 3, 3) temporaries
-                a, b, c = [x[i].astype(np.float64, copy=False) for i in idx]
-                for e, (p, q) in enumerate(((a, b), (b, c), (c, a))):
-                    np.subtract(p, q, out=d)
-                    np.multiply(d, d, out=d)
-                    np.add(sq[e], d, out=sq[e])
-            best[n] = min(best[n], float(sq.min(initial=np.inf)))
-    return [float(np.sqrt(m)) for m in best]
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _shortest_edge2(verts, faces, n_chunks, float32):  # pragma: no cover - jitted
+    """Squared shortest edge of ``faces`` per chunk of faces: the coordinates (rounded to
+    float32 if ``float32``) subtracted, squared and summed in float64, x then y then z."""
+    m = faces.shape[0]
+    step = (m + n_chunks - 1) // n_chunks
+    out = np.full(n_chunks, np.inf)
+    for c in prange(n_chunks):
+        best = np.inf
+        for t in range(c * step, min(m, (c + 1) * step)):
+            for e in range(3):
+                a, b = faces[t, e], faces[t, (e + 1) % 3]
+                s = 0.0
+                for k in range(3):
+                    p, q = verts[a, k], verts[b, k]
+                    if float32:
+                        p, q = np.float64(np.float32(p)), np.float64(np.float32(q))
+                    d = p - q
+                    s += d * d
+                best = min(best, s)
+        out[c] = best
+    return out
 
 
 def min_edge_as_stored(mesh: Mesh, fmt: str) -> tuple[float, str]:
@@ -98,9 +99,10 @@ def min_edge_as_stored(mesh: Mesh, fmt: str) -> tuple[float, str]:
     the minimum (``"after float32 rounding"`` or ``"as written"``), for messages.
     """
     if fmt == "stl":
-        return _shortest_edges(mesh.vertices, mesh.faces, (True,))[0], "after float32 rounding"
+        return shortest_edge(mesh.vertices, mesh.faces, float32=True), "after float32 rounding"
     if fmt == "3mf":
-        short32, short64 = _shortest_edges(mesh.vertices, mesh.faces, (True, False))
+        short32 = shortest_edge(mesh.vertices, mesh.faces, float32=True)
+        short64 = shortest_edge(mesh.vertices, mesh.faces)
         if short64 <= short32:
             return short64, "as written"
         return short32, "after float32 rounding"

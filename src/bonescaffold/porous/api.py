@@ -34,6 +34,7 @@ from .common import (
     solve_for_porosity,
 )
 from .lattice import UNIT_CELLS
+from .names import ARCHITECTURES
 from .slivers import remove_slivers
 from .targets import (
     DEFAULT_MIN_FEATURE_MM,
@@ -53,7 +54,6 @@ from .tpms import TPMS_KINDS
 
 TPMS = TPMS_KINDS
 LATTICES = UNIT_CELLS
-ARCHITECTURES = ("voronoi", *LATTICES, *TPMS)
 assert set(registered()) == set(ARCHITECTURES), "every architecture has its builder"
 Architecture = Literal[
     "voronoi", "simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin",

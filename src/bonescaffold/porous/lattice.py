@@ -58,9 +58,7 @@ from ..kernel.fields import capsules
 from ..kernel.levelset import LevelSet, check_grid_memory
 from ..kernel.sampling import trilinear, trilinear_points
 from .common import LatticeFrame, check_cell_size, fill_closed_pores, frame_arrays
-
-#: the unit cells of :func:`strut_lattice`
-UNIT_CELLS = ("simple-cubic", "bcc", "fcc", "octet", "diamond", "tetrahedral", "kelvin")
+from .names import UNIT_CELLS  # the unit cells of :func:`strut_lattice`
 
 #: unit-cell node coordinates are multiples of 1/_QUANT (exact dedupe by integer keys)
 _QUANT = 4

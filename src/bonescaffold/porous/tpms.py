@@ -100,9 +100,8 @@ from ..errors import ParameterError
 from ..kernel.fields import capsules
 from ..kernel.levelset import DTYPE, LevelSet, overlap_slices
 from .common import LatticeFrame, check_cell_size, fill_closed_pores, frame_arrays
+from .names import TPMS_KINDS  # the surfaces of :func:`tpms_sheet`
 
-#: the surfaces of :func:`tpms_sheet`
-TPMS_KINDS = ("gyroid", "schwarz-p", "schwarz-d", "neovius", "iwp", "fischer-koch-s", "lidinoid")
 #: level c of each surface (see the module docstring)
 _LEVELS = (0.0, 0.0, 0.0, 0.0, 0.2315, 0.0, 0.0)
 #: largest channel radius, in cells, of each side (-, +) of the surface: a wall thicker than

@@ -9,11 +9,13 @@ soup, so the reader welds corners with exactly equal coordinates into shared ver
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from numba import njit, prange
 
 from ...atomic import atomic_open
 from ...errors import InputError
@@ -133,18 +135,51 @@ def write_stl(
         fh.write(_STL_HEADER)
         fh.write(struct.pack("<I", mesh.n_faces))
         for start in range(0, mesh.n_faces, CHUNK):
-            fh.write(_stl_records(mesh.vertices, mesh.faces[start : start + CHUNK]).tobytes())
+            fh.write(_stl_records(mesh.vertices, mesh.faces[start : start + CHUNK]).view(np.uint8))
 
 
 def _stl_records(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Binary STL records of ``faces`` (normal, 3 corners, attribute 0)."""
-    corners = vertices[faces].astype(np.float32)
-    c = corners.astype(np.float64)  # the normal of the triangle as stored
-    n = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    np.divide(n, length, out=n, where=length > 0)
-    n[length[:, 0] == 0] = 0.0
-    rec = np.zeros(len(faces), dtype=_STL_RECORD)
-    rec["normal"] = n
-    rec["corners"] = corners
+    rec = np.empty(len(faces), dtype=_STL_RECORD)
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    _fill_records(v, f, rec.view(np.uint8))
     return rec
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _fill_records(vertices, faces, out):  # pragma: no cover - jitted
+    """Write the 50-byte record of every face into ``out`` (uint8, 50 m bytes).
+
+    The corners are rounded to float32; the normal is that of the triangle as stored: the
+    float64 cross product of the rounded corners' edges (the operations of ``numpy.cross``,
+    in its order, and ``numpy.linalg.norm``'s sum of squares), divided by its length and
+    rounded to float32; zero for a degenerate triangle. The attribute word is 0.
+    """
+    m = faces.shape[0]
+    block = 4096
+    for b in prange((m + block - 1) // block):
+        vals = np.empty(12, np.float32)  # normal, then the three corners
+        raw = vals.view(np.uint8)
+        c = np.empty((3, 3))
+        for t in range(b * block, min(m, (b + 1) * block)):
+            for k in range(3):
+                for d in range(3):
+                    x = np.float32(vertices[faces[t, k], d])
+                    vals[3 + 3 * k + d] = x
+                    c[k, d] = np.float64(x)
+            a0, a1, a2 = c[1, 0] - c[0, 0], c[1, 1] - c[0, 1], c[1, 2] - c[0, 2]
+            b0, b1, b2 = c[2, 0] - c[0, 0], c[2, 1] - c[0, 1], c[2, 2] - c[0, 2]
+            n0 = a1 * b2 - a2 * b1
+            n1 = a2 * b0 - a0 * b2
+            n2 = a0 * b1 - a1 * b0
+            length = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            if length > 0.0:
+                vals[0], vals[1], vals[2] = n0 / length, n1 / length, n2 / length
+            else:
+                vals[0], vals[1], vals[2] = 0.0, 0.0, 0.0
+            base = 50 * t
+            for i in range(48):
+                out[base + i] = raw[i]
+            out[base + 48] = 0
+            out[base + 49] = 0
