@@ -6,9 +6,10 @@ fresh process so that the peak memory (max RSS) is that size's own.
 
 Then the whole-process round trip, as a user runs it: ``bonescaffold remesh`` (read, mesh →
 level set, level set → mesh, the exact printability check, write) against ``vdb_tool -read
--mesh2ls -ls2mesh -write`` (no check), each a fresh process, alternating, wall-clock medians
-and each process's own peak memory. ``vdb_tool`` comes from Debian's ``libopenvdb-tools``,
-installed here when missing (as root, or with password-less sudo).
+-mesh2ls -ls2mesh -write`` (no check; binary PLY, as its meshes have quads, which STL cannot
+hold), each a fresh process, alternating, wall-clock medians and each process's own peak
+memory. ``vdb_tool`` comes from Debian's ``libopenvdb-tools``, installed here when missing
+(as root, or with password-less sudo).
 
     .venv/bin/python benchmarks/bench_kernel.py [--voxels 0.4 0.3 0.2]
         [--round-trip-voxels 0.2] [--adaptivity 0 0.5] [--repeats 5] [--round-trip-only]
@@ -160,9 +161,17 @@ def round_trip(src: Path, voxel: float, adaptivity: float, repeats: int, vdb: st
         f"{out}_ours.stl", "--voxel", str(voxel), "--adaptivity", str(adaptivity),
     ]  # fmt: skip
     theirs = [
-        vdb or "vdb_tool", "-read", str(src), "-mesh2ls", f"voxel={voxel}", "width=3",
-        "-ls2mesh", f"adapt={adaptivity}", "-write", f"{out}_vdb.stl",
-    ]  # fmt: skip
+        vdb or "vdb_tool",
+        "-read",
+        str(src),
+        "-mesh2ls",
+        f"voxel={voxel}",
+        "width=3",
+        "-ls2mesh",
+        f"adapt={adaptivity:g}",
+        "-write",
+        f"{out}_vdb.ply",
+    ]  # fmt: skip  (binary PLY: vdb_tool's meshes have quads, which STL cannot hold)
     runs: dict[str, list[tuple[float, float]]] = {"ours": [], "openvdb": []}
     _timed_process(ours)  # a first run loads the kernels' cache from disk into the page cache
     for _ in range(repeats):

@@ -327,7 +327,7 @@ def make_porous(
         return filled, dropped
 
     if params.pore_diameter is not None:
-        return _pore_target(solid, params, flange_region, frame, finished)
+        return _pore_target(solid, params, flange_region, frame, finished, bone)
     build, cells = _builder(params, solid, frame, bone)
     size_mm: float | None
     if params.grading is not None:
@@ -375,7 +375,9 @@ def _check_min_feature(params: PorousParams, size_mm: float) -> None:
         )
 
 
-def _pore_target(solid, params: PorousParams, flange_region, frame, finished) -> PorousResult:
+def _pore_target(
+    solid, params: PorousParams, flange_region, frame, finished, bone=None
+) -> PorousResult:
     """make_porous with a pore_diameter target (see :mod:`bonescaffold.porous.targets`)."""
     a, size_name = params.architecture, params.size_name
     voronoi = a == "voronoi"
@@ -404,8 +406,9 @@ def _pore_target(solid, params: PorousParams, flange_region, frame, finished) ->
             length = (box / n) ** (1.0 / 3.0)
         else:
             p = params.model_copy(update={"cell_size": length})
-        ls, dropped = finished(p, size)
-        cells = _builder(p, solid, frame)[1]()
+        pattern, cells_of = _builder(p, solid, frame, bone)  # one builder: seeds made once
+        ls, dropped = finished(p, size, pattern)
+        cells = cells_of()
         poro = porosity(solid, ls, flange_region)
         d = mean_pore_diameter(solid, ls, cells, flange_region, t.definition)
         return Trial(length, size, poro, d, ls, dropped, {"params": p, "cells": cells})

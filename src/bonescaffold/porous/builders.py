@@ -18,7 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 from typing import Any, Protocol
+
+import numpy as np
 
 from ..errors import ParameterError
 from ..kernel.levelset import LevelSet
@@ -27,7 +30,7 @@ from .cells import PoreCells
 from .common import LatticeFrame, bone_distance
 from .lattice import UNIT_CELLS, strut_lattice
 from .tpms import TPMS_KINDS, tpms_sheet
-from .voronoi import voronoi_seeds, voronoi_struts
+from .voronoi import seed_solid, voronoi_struts
 
 #: a strut diameter / wall thickness: mm, or a callable of world coordinates (mm → mm)
 Size = float | Callable[..., Any]
@@ -99,28 +102,30 @@ def voronoi(params, solid: LevelSet, frame: LatticeFrame | None, bone: LevelSet 
     density with ``cell_grading``); the cells are the seeds' Voronoi cells."""
     closed, g = params.closed, params.cell_grading
     if g is None:
+        # the seeds and the geometry they come from, once for every diameter and the cells
+        seeded = cache(lambda: seed_solid(solid, params.n_random, params.n_surface, params.seed))
 
         def pattern(size: Size) -> LevelSet:
             return voronoi_struts(solid, params.n_random, params.n_surface, params.seed, size,
-                                  close_boundary=closed)  # fmt: skip
+                                  close_boundary=closed, seeded=seeded())  # fmt: skip
 
         def cells() -> PoreCells:
-            seeds = voronoi_seeds(solid, params.n_random, params.n_surface, params.seed)
-            return PoreCells("voronoi", seeds=seeds)
+            return PoreCells("voronoi", seeds=np.array(seeded().seeds))
 
         return Built(pattern, cells)
     dist = _graded_distance(params, solid, bone)
     pts = cg.graded_random_points(solid, g.at_bone, g.far, g.distance, dist, params.seed)
+    seeded_graded = cache(lambda: seed_solid(solid, len(pts), params.n_surface, params.seed, pts))
 
     def graded(size: Size) -> LevelSet:
         d = size if callable(size) else cg.scaled_diameter(size, g.at_bone, g.far,
                                                             g.distance, dist)  # fmt: skip
         return voronoi_struts(solid, 0, params.n_surface, params.seed, d,
-                              close_boundary=closed, random_points=pts)  # fmt: skip
+                              close_boundary=closed, random_points=pts,
+                              seeded=seeded_graded())  # fmt: skip
 
     def graded_cells() -> PoreCells:
-        seeds = voronoi_seeds(solid, len(pts), params.n_surface, params.seed, pts)
-        return PoreCells("voronoi", seeds=seeds)
+        return PoreCells("voronoi", seeds=np.array(seeded_graded().seeds))
 
     return Built(graded, graded_cells)
 

@@ -44,8 +44,9 @@ from __future__ import annotations
 import heapq
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from numba import njit, prange
 from scipy.sparse import coo_matrix
@@ -196,41 +197,65 @@ def _surface_points(solid: LevelSet) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _propagate_feet(phi, band, offset, h, surface, foot, dist2, front, cap):  # pragma: no cover
+def _propagate_feet(
+    phi, band, offset, h, surface, foot, dist2, front, cap, n_chunks_max
+):  # pragma: no cover - jitted
     """Closest-point propagation, in place: from the samples in ``front`` outwards, every
     sample inside or within the band takes the closest of its 26 neighbours' feet (surface
     point indices) if that is closer than its own and than ``cap``. Updates are computed
     from the previous front's state and applied afterwards, so the result does not depend
-    on the thread schedule."""
+    on the thread schedule.
+
+    Each step gathers the front's neighbours in parallel chunks. Two threads may both take
+    a neighbour the other is marking, so a candidate can appear twice: it then gets the same
+    update twice (it is computed from the previous state), and the next front holds it twice
+    (its neighbours are marked by the first copy). The set of candidates and every update,
+    hence the result, are those of a serial gather. ``n_chunks_max``: chunks per step."""
     nx, ny, nz = phi.shape
     n = nx * ny * nz
     cap2 = cap * cap
     flat_phi = phi.ravel()
     mark = np.zeros(n, dtype=np.uint8)
     while front.shape[0] > 0:
-        cand = np.empty(26 * front.shape[0], dtype=np.int64)
-        nc = 0
-        for q in range(front.shape[0]):
-            c = front[q]
-            i, rem = c // (ny * nz), c % (ny * nz)
-            j, k = rem // nz, rem % nz
-            for di in range(-1, 2):
-                ii = i + di
-                if ii < 0 or ii >= nx:
-                    continue
-                for dj in range(-1, 2):
-                    jj = j + dj
-                    if jj < 0 or jj >= ny:
+        nf = front.shape[0]
+        n_chunks = max(1, min(n_chunks_max, nf // 256))
+        step = (nf + n_chunks - 1) // n_chunks
+        gathered = np.empty(26 * nf, dtype=np.int64)
+        counts = np.zeros(n_chunks, dtype=np.int64)
+        for b in prange(n_chunks):
+            base = 26 * b * step
+            nc = 0
+            for q in range(b * step, min(nf, (b + 1) * step)):
+                c = front[q]
+                i, rem = c // (ny * nz), c % (ny * nz)
+                j, k = rem // nz, rem % nz
+                for di in range(-1, 2):
+                    ii = i + di
+                    if ii < 0 or ii >= nx:
                         continue
-                    for dk in range(-1, 2):
-                        kk = k + dk
-                        if kk < 0 or kk >= nz:
+                    for dj in range(-1, 2):
+                        jj = j + dj
+                        if jj < 0 or jj >= ny:
                             continue
-                        m = (ii * ny + jj) * nz + kk
-                        if mark[m] == 0 and flat_phi[m] < band:
-                            mark[m] = 1
-                            cand[nc] = m
-                            nc += 1
+                        for dk in range(-1, 2):
+                            kk = k + dk
+                            if kk < 0 or kk >= nz:
+                                continue
+                            m = (ii * ny + jj) * nz + kk
+                            if mark[m] == 0 and flat_phi[m] < band:
+                                mark[m] = 1
+                                gathered[base + nc] = m
+                                nc += 1
+            counts[b] = nc
+        starts = np.zeros(n_chunks + 1, dtype=np.int64)
+        for b in range(n_chunks):
+            starts[b + 1] = starts[b] + counts[b]
+        nc = starts[n_chunks]
+        cand = np.empty(nc, dtype=np.int64)
+        for b in prange(n_chunks):
+            base = 26 * b * step
+            for q in range(counts[b]):
+                cand[starts[b] + q] = gathered[base + q]
         new_foot = np.full(nc, -1, dtype=np.int32)
         new_d2 = np.empty(nc, dtype=np.float32)
         for q in prange(nc):
@@ -260,15 +285,16 @@ def _propagate_feet(phi, band, offset, h, surface, foot, dist2, front, cap):  # 
                             best, bf = dd, f
             new_foot[q] = bf
             new_d2[q] = best
-        n_changed = 0
-        for q in range(nc):
-            mark[cand[q]] = 0
-            if new_foot[q] >= 0 and new_foot[q] != foot[cand[q]]:
+        changed = np.zeros(nc, dtype=np.bool_)
+        for q in prange(nc):
+            c = cand[q]
+            mark[c] = 0
+            changed[q] = new_foot[q] >= 0 and new_foot[q] != foot[c]
+        for q in prange(nc):  # copies of a candidate write the same values
+            if changed[q]:
                 foot[cand[q]] = new_foot[q]
                 dist2[cand[q]] = new_d2[q]
-                cand[n_changed] = cand[q]
-                n_changed += 1
-        front = cand[:n_changed].copy()
+        front = cand[changed]
 
 
 def _cell_size(lo: np.ndarray, hi: np.ndarray, voxel: float, n_seeds: int) -> float:
@@ -310,6 +336,7 @@ def _propagate(geo: _Geometry, front: np.ndarray) -> None:
         geo.dist2_grid,
         np.ascontiguousarray(front, dtype=np.int64),
         geo.cap,
+        8 * numba.get_num_threads(),
     )
     v = s.values.ravel()
     active = np.flatnonzero(v < s.band)
@@ -434,6 +461,32 @@ def _random_points(points) -> np.ndarray | None:
     return pts
 
 
+@dataclass(frozen=True)
+class SeededSolid:
+    """The seeds of a Voronoi scaffold and the geometry of the solid they were drawn from
+    (depth to one mean cell size), made once by :func:`seed_solid` for every strut diameter:
+    a porosity or pore-size solve builds the struts several times, and the pore cells need
+    the seeds too. The geometry is never changed; :func:`voronoi_struts` deepens a copy."""
+
+    solid: LevelSet
+    geometry: _Geometry
+    seeds: np.ndarray  # (n_random + n_surface, 3) mm, random points first
+
+
+def seed_solid(
+    solid: LevelSet, n_random: int, n_surface: int, seed: int, random_points=None
+) -> SeededSolid:
+    """The seeds of :func:`voronoi_seeds` with the geometry they were drawn from."""
+    pts = _random_points(random_points)
+    if pts is not None:
+        n_random = len(pts)
+    n_random, n_surface, seed = _validate_counts(n_random, n_surface, seed)
+    geo = _seed_geometry(solid, n_random, n_surface)
+    seeds = _seeds(geo, n_random, n_surface, seed, pts)
+    seeds.flags.writeable = False
+    return SeededSolid(solid, geo, seeds)
+
+
 def voronoi_seeds(
     solid: LevelSet, n_random: int, n_surface: int, seed: int, random_points=None
 ) -> np.ndarray:
@@ -454,12 +507,7 @@ def voronoi_seeds(
     -------
     (n_random + n_surface, 3) float64 world coordinates in mm, random points first.
     """
-    pts = _random_points(random_points)
-    if pts is not None:
-        n_random = len(pts)
-    n_random, n_surface, seed = _validate_counts(n_random, n_surface, seed)
-    geo = _seed_geometry(solid, n_random, n_surface)
-    return _seeds(geo, n_random, n_surface, seed, pts)
+    return seed_solid(solid, n_random, n_surface, seed, random_points).seeds.copy()
 
 
 # -------------------------------------------------------------------------------------------
@@ -852,11 +900,12 @@ def _prepare(
     seed: int,
     strut_diameter: Diameter,
     random_points=None,
+    seeded: SeededSolid | None = None,
 ) -> tuple[_Geometry, np.ndarray, float, float]:
-    pts = _random_points(random_points)
-    if pts is not None:
-        n_random = len(pts)
-    n_random, n_surface, seed = _validate_counts(n_random, n_surface, seed)
+    if seeded is None:
+        seeded = seed_solid(solid, n_random, n_surface, seed, random_points)
+    elif seeded.solid is not solid:
+        raise ValueError("seeded was made for another solid")
     _validate_scalar_diameter(strut_diameter, solid.voxel)
     if callable(strut_diameter):
         ijk = np.argwhere(solid.values < 0)
@@ -865,10 +914,12 @@ def _prepare(
         d = np.array([float(strut_diameter)])
     _check_diameter_values(d, solid.voxel)
     d_min, d_max = float(d.min()), float(d.max())
-    geo = _seed_geometry(solid, n_random, n_surface)
-    seeds = _seeds(geo, n_random, n_surface, seed, pts)
+    # the propagation continues in place: on a copy of the seeds' geometry, so that every
+    # diameter starts from the same state (and gives what a fresh preparation would)
+    base = seeded.geometry
+    geo = replace(base, foot_grid=base.foot_grid.copy(), dist2_grid=base.dist2_grid.copy())
     _deepen(geo, _tube_reach(solid, d_max) + 2.0 * solid.voxel)
-    return geo, seeds, d_min, d_max
+    return geo, np.array(seeded.seeds), d_min, d_max
 
 
 def voronoi_network(
@@ -888,6 +939,7 @@ def voronoi_struts(
     *,
     close_boundary: bool = True,
     random_points=None,
+    seeded: SeededSolid | None = None,
 ) -> LevelSet:
     """Voronoi tessellation scaffold confined to ``solid`` (paper A.3.1, see module docstring).
 
@@ -901,6 +953,9 @@ def voronoi_struts(
         boundary net the cut struts end on); without it the cut struts end loose.
     random_points : the random seeds themselves instead of ``n_random`` uniform ones (see
         :func:`voronoi_seeds`).
+    seeded : :func:`seed_solid` of this solid with these seed arguments, made once for
+        several diameters (the seed arguments are then not read again); the result is the
+        same as without it.
 
     Returns
     -------
@@ -913,7 +968,7 @@ def voronoi_struts(
         empty solid, or no strut inside the solid.
     """
     geo, seeds, d_min, d_max = _prepare(
-        solid, n_random, n_surface, seed, strut_diameter, random_points
+        solid, n_random, n_surface, seed, strut_diameter, random_points, seeded
     )
     dia = _diagram(geo, seeds, strut_diameter, d_min, d_max)
     net = dia.network
@@ -937,8 +992,10 @@ def voronoi_struts(
 
 
 __all__ = [
+    "SeededSolid",
     "VoronoiNetwork",
     "local_thickness",
+    "seed_solid",
     "voronoi_network",
     "voronoi_seeds",
     "voronoi_struts",
