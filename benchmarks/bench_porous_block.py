@@ -11,9 +11,9 @@ voids filled), meshed at adaptivity 0 and proven printable by ``check_mesh``, ea
 (wall-clock seconds, best of ``--repeat``, after one untimed run that compiles the kernels),
 with the allocator settings every ``bonescaffold`` command runs with. Beside the proof from
 the mesh's lattice cells, the same mesh is checked with its lattice claim removed (the
-general broad phase): the baseline of the proof in the same run. ``--target``: the gyroid
-and BCC again with that porosity as a target instead of their size (the solve), for the
-issue's "a porosity target at most 2× the plain conversion".
+general broad phase): the baseline of the proof in the same run. ``--target``: the Voronoi,
+gyroid and BCC again with that porosity as a target instead of their size (the solve): at most
+twice the plain conversion's time is the aim.
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def main() -> None:
     tune_allocation()
     solid = fields.box([0.0] * 3, [40.0] * 3, args.voxel)
     rows = [run(a, solid, args.repeat) for a in args.archs]
-    for a in ("gyroid", "bcc"):
+    for a in ("voronoi", "gyroid", "bcc"):  # one of each family
         if a in args.archs:
             rows.append(run(a, solid, args.repeat, {"porosity": args.target}))
     print(f"40 mm block at {args.voxel:g} mm; seconds, best of {args.repeat}")
