@@ -250,3 +250,17 @@ def test_nan_rows_weld_by_bits_but_corners_never():
     cv, cf = weld_corners(v)
     np.testing.assert_array_equal(cf, [[0, 1, 2]])
     assert np.isnan(cv[:, 0]).all()
+
+
+@pytest.mark.parametrize("n_parts", [1, 2, 3, 7])
+def test_unique_rows_do_not_depend_on_the_number_of_parts(n_parts):
+    """Every split of the rows into parts gives the labels of the serial weld."""
+    from bonescaffold.mesh.weld import _unique_rows_parallel
+
+    rng = np.random.default_rng(n_parts)
+    rows = rng.integers(0, 40, size=(200_000, 3)).astype(np.uint64)  # many repeats
+    rows[::97] = rows[0]
+    inverse, first = _unique_rows_parallel(rows, n_parts)
+    old_inverse, old_first = _old_unique_rows(rows)
+    assert np.array_equal(inverse, old_inverse) and np.array_equal(first, old_first)
+    assert 1000 < len(first) < len(rows)

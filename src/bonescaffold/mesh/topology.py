@@ -92,11 +92,15 @@ def _fill_edges(faces, V, start, order, upper, first, ne):  # pragma: no cover -
     """The edges of each vertex (ids from ``first[v]``, in the order of its half-edges), with
     their incidences and lengths; each vertex writes only its own edges and half-edges."""
     nh = 3 * faces.shape[0]
-    he_edge = np.full(nh, -1, dtype=np.int64)
+    # set in parallel, not by np.full: a serial fill of these arrays (and the first touch
+    # of their pages) would cost as much as the matching itself
+    he_edge = np.empty(nh, dtype=np.int64)
+    for h in prange(nh):
+        he_edge[h] = -1  # loops keep it
     ends = np.empty((ne, 2), dtype=np.int64)
-    count = np.zeros(ne, dtype=np.int64)
-    forward = np.zeros(ne, dtype=np.int64)
-    he = np.full((ne, 2), -1, dtype=np.int64)
+    count = np.empty(ne, dtype=np.int64)
+    forward = np.empty(ne, dtype=np.int64)
+    he = np.empty((ne, 2), dtype=np.int64)
     length = np.empty(ne)
     for v in prange(start.shape[0] - 1):
         top = first[v]
@@ -113,6 +117,10 @@ def _fill_edges(faces, V, start, order, upper, first, ne):  # pragma: no cover -
                 top += 1
                 ends[e, 0] = v
                 ends[e, 1] = w
+                count[e] = 0
+                forward[e] = 0
+                he[e, 0] = -1
+                he[e, 1] = -1
                 d0 = V[v, 0] - V[w, 0]
                 d1 = V[v, 1] - V[w, 1]
                 d2 = V[v, 2] - V[w, 2]

@@ -15,8 +15,9 @@ Conventions
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 __all__ = ["weld_corners", "weld_vertices"]
 
@@ -24,44 +25,83 @@ __all__ = ["weld_corners", "weld_vertices"]
 _NAN_KEY = np.uint64(0x7FF8000000000000)
 
 
-@njit(cache=True, nogil=True)
-def _unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact unique rows of an (n, 3) uint64 array by open addressing.
-
-    Returns ``inverse`` (n,) labels in first-occurrence order and ``first`` (k,) the row index
-    of each label's first occurrence. Deterministic and O(n).
-    """
-    n = bits.shape[0]
-    size = 1
-    while size < 2 * n + 2:
-        size *= 2
-    mask = np.uint64(size - 1)
-    table = np.full(size, -1, dtype=np.int64)
-    inverse = np.empty(n, dtype=np.int64)
-    first = np.empty(n, dtype=np.int64)
-    k = 0
+@njit(cache=True, nogil=True, inline="always")
+def _row_hash(bits, i):  # pragma: no cover - jitted
     c1 = np.uint64(0x9E3779B97F4A7C15)
     c2 = np.uint64(0xC2B2AE3D27D4EB4F)
     c3 = np.uint64(0x165667B19E3779F9)
-    s = np.uint64(31)
-    for i in range(n):
-        h = bits[i, 0] * c1 ^ bits[i, 1] * c2 ^ bits[i, 2] * c3
-        h ^= h >> s
-        slot = h & mask
-        while True:
-            u = table[slot]
-            if u < 0:
-                table[slot] = k
-                first[k] = i
-                inverse[i] = k
-                k += 1
-                break
-            r = first[u]
-            if bits[r, 0] == bits[i, 0] and bits[r, 1] == bits[i, 1] and bits[r, 2] == bits[i, 2]:
-                inverse[i] = u
-                break
-            slot = (slot + np.uint64(1)) & mask
-    return inverse, first[:k].copy()
+    h = bits[i, 0] * c1 ^ bits[i, 1] * c2 ^ bits[i, 2] * c3
+    return h ^ (h >> np.uint64(31))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _unique_rows_parallel(bits, n_parts):  # pragma: no cover - jitted
+    """Exact unique rows of an (n, 3) uint64 array by open addressing, in parallel.
+
+    The rows are split into ``n_parts`` parts by their hash's top bits (equal rows share a
+    part); each part is scanned in row order into its own table, so every row finds the
+    first occurrence of its value. Returns ``inverse`` (n,) labels in first-occurrence order
+    and ``first`` (k,) the row of each label's first occurrence: deterministic and O(n),
+    the same for any ``n_parts``.
+    """
+    n = bits.shape[0]
+    hashes = np.empty(n, dtype=np.uint64)
+    for i in prange(n):
+        hashes[i] = _row_hash(bits, i)
+    top = np.uint64(58)  # parts from the top 6 bits, slots from the low ones
+    counts = np.zeros(n_parts, dtype=np.int64)
+    for p in prange(n_parts):
+        c = 0
+        for i in range(n):
+            c += np.int64(hashes[i] >> top) % n_parts == p
+        counts[p] = c
+    rep = np.empty(n, dtype=np.int64)  # the first row with the same value
+    for p in prange(n_parts):
+        size = 1
+        while size < 2 * counts[p] + 2:
+            size *= 2
+        mask = np.uint64(size - 1)
+        table = np.full(size, -1, dtype=np.int64)
+        for i in range(n):
+            h = hashes[i]
+            if np.int64(h >> top) % n_parts != p:
+                continue
+            slot = h & mask
+            while True:
+                r = table[slot]
+                if r < 0:
+                    table[slot] = i
+                    rep[i] = i
+                    break
+                if (
+                    bits[r, 0] == bits[i, 0]
+                    and bits[r, 1] == bits[i, 1]
+                    and bits[r, 2] == bits[i, 2]
+                ):
+                    rep[i] = r
+                    break
+                slot = (slot + np.uint64(1)) & mask
+    label = np.empty(n, dtype=np.int64)
+    k = 0
+    for i in range(n):  # first occurrences in row order
+        if rep[i] == i:
+            label[i] = k
+            k += 1
+    first = np.empty(k, dtype=np.int64)
+    inverse = np.empty(n, dtype=np.int64)
+    for i in prange(n):
+        inverse[i] = label[rep[i]]
+        if rep[i] == i:
+            first[label[i]] = i
+    return inverse, first
+
+
+def _unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact unique rows of an (n, 3) uint64 array: ``inverse`` (n,) labels in first-occurrence
+    order and ``first`` (k,) the row index of each label's first occurrence (see
+    :func:`_unique_rows_parallel`). Deterministic and O(n)."""
+    n_parts = max(1, min(numba.get_num_threads(), len(bits) // 65536))
+    return _unique_rows_parallel(np.ascontiguousarray(bits), n_parts)
 
 
 def weld_vertices(
