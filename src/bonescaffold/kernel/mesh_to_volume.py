@@ -44,7 +44,7 @@ from numba import njit, prange
 
 from ..errors import InputError, ParameterError, ResourceError
 from ..mesh.core import Mesh
-from ..mesh.weld import weld_vertices
+from ..mesh.weld import unique_rows, weld_vertices
 from .closest_point import band_distance
 from .levelset import DEFAULT_BAND_VOXELS, LevelSet, check_grid_memory, index_box
 from .levelset import validate_voxel as _validate_voxel
@@ -110,7 +110,7 @@ def _weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.ascontiguousarray(v), np.ascontiguousarray(f[keep])
 
 
-def _merge_duplicate_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+def _merge_duplicate_faces(faces: np.ndarray) -> np.ndarray:
     """Faces with the same vertex set are merged by their net orientation.
 
     Each face counts +1 or -1 by whether it is an even or odd permutation of its sorted vertex
@@ -123,16 +123,11 @@ def _merge_duplicate_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
     even = ((a < b) & (b < c)) | ((b < c) & (c < a)) | ((c < a) & (a < b))
     orient = np.where(even, 1, -1)
-    if int(n_vertices) ** 3 < 2**62:
-        n = np.int64(n_vertices)
-        key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    else:  # too many vertices for one int64 key
-        _, first, inverse = np.unique(s, axis=0, return_index=True, return_inverse=True)
-        inverse = inverse.reshape(-1)
+    # labels in first-occurrence order (an exact hash of the triples), so the kept faces come
+    # in input order: usually coherent in space
+    inverse, first = unique_rows(s.view(np.uint64))
     net = np.bincount(inverse, weights=orient, minlength=len(first))
     keep = np.flatnonzero(net != 0)
-    keep = keep[np.argsort(first[keep], kind="stable")]  # input order: usually coherent in space
     out = s[first[keep]]
     flip = net[keep] < 0
     out[flip] = out[flip][:, [0, 2, 1]]
@@ -225,7 +220,7 @@ def _clean_for_sign(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, bool]:
     v, f = _weld(mesh.vertices, mesh.faces)
     closed = False
     if len(f):
-        f = _merge_duplicate_faces(f, len(v))
+        f = _merge_duplicate_faces(f)
     if len(f):
         f, closed = _orient_consistently(v, f)
     return v, np.ascontiguousarray(f, dtype=np.int64), closed

@@ -19,7 +19,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["weld_corners", "weld_vertices"]
+__all__ = ["unique_rows", "weld_corners", "weld_vertices"]
 
 #: the bits of a quiet NaN: no NaN-free row starts with them (keys of NaN rows in weld_corners)
 _NAN_KEY = np.uint64(0x7FF8000000000000)
@@ -96,7 +96,7 @@ def _unique_rows_parallel(bits, n_parts):  # pragma: no cover - jitted
     return inverse, first
 
 
-def _unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact unique rows of an (n, 3) uint64 array: ``inverse`` (n,) labels in first-occurrence
     order and ``first`` (k,) the row index of each label's first occurrence (see
     :func:`_unique_rows_parallel`). Deterministic and O(n)."""
@@ -127,7 +127,7 @@ def weld_vertices(
         The faces on the welded vertices (collapsed faces are kept).
     """
     v = np.ascontiguousarray(vertices, dtype=np.float64) + 0.0  # -0.0 -> +0.0
-    inverse, first = _unique_rows(v.view(np.uint64).reshape(-1, 3))
+    inverse, first = unique_rows(v.view(np.uint64).reshape(-1, 3))
     if not sort:
         return v[first], inverse[np.asarray(faces, dtype=np.int64)]
     w = v[first]
@@ -161,5 +161,5 @@ def weld_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         keys[nan, 0] = _NAN_KEY
         keys[nan, 1] = nan.astype(np.uint64)
         keys[nan, 2] = 0
-    inverse, first = _unique_rows(keys)
+    inverse, first = unique_rows(keys)
     return v[first], inverse.reshape(-1, 3)
