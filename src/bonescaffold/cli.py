@@ -216,6 +216,7 @@ def cmd_remesh(args: argparse.Namespace) -> int:
         ls = mesh_to_levelset(mesh, args.voxel, path=args.input)
     with prog.step(f"level set -> mesh (adaptivity {args.adaptivity})"):
         out = as_stored(levelset_to_mesh(ls, adaptivity=args.adaptivity))
+    del ls  # the grid's memory serves the check
     with prog.step("printability check"):
         report = check_mesh(out, min_edge_tol=MIN_EDGE_MM)
     if not report.printable:  # never write a mesh we cannot vouch for
