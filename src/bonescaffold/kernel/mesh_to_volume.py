@@ -43,7 +43,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import InputError, ParameterError, ResourceError
-from ..mesh.core import Mesh
+from ..mesh.core import Mesh, column_bounds
 from ..mesh.weld import unique_rows, weld_vertices
 from .closest_point import band_distance
 from .levelset import DEFAULT_BAND_VOXELS, LevelSet, check_grid_memory, index_box
@@ -948,8 +948,7 @@ def mesh_to_levelset(
         raise InputError("every triangle of the mesh is degenerate or cancelled", path)
     used = np.zeros(len(v), dtype=bool)
     used[f.reshape(-1)] = True
-    used = v[used]
-    offset, shape = index_box(used.min(axis=0), used.max(axis=0), voxel, pad_mm=band + voxel)
+    offset, shape = index_box(*column_bounds(v[used]), voxel, pad_mm=band + voxel)
     if box is None:
         _check_memory(shape, path)
         values = _distance_and_sign(v, f, offset, shape, voxel, band, True, closed=closed)

@@ -76,7 +76,8 @@ class Mesh:
             return 0.0
         v = np.ascontiguousarray(self.vertices, dtype=np.float64)
         # Centre on the bounding box to keep the sum well conditioned far from the origin.
-        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        lo, hi = column_bounds(v)
+        c = 0.5 * (lo + hi)
         f = np.ascontiguousarray(self.faces, dtype=np.int64)
         return float(_signed_volume6(v, f, c)) / 6.0
 
@@ -94,7 +95,7 @@ class Mesh:
 
     @cached_property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+        return column_bounds(self.vertices)
 
     @property
     def extent(self) -> np.ndarray:
@@ -110,6 +111,52 @@ class Mesh:
 
     def __repr__(self) -> str:
         return f"Mesh(vertices={self.n_vertices}, faces={self.n_faces}, name={self.name!r})"
+
+
+def column_bounds(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The least and the greatest value of each column of an (n, 3) array (n >= 1): what
+    ``v.min(axis=0), v.max(axis=0)`` give, NaN included, as float64 (mm for vertices), in one
+    parallel pass (NumPy's reduction across the rows of a 3-column array is strided)."""
+    a = np.ascontiguousarray(v, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) == 0:
+        return a.min(axis=0), a.max(axis=0)  # NumPy's own errors and shapes
+    n_chunks = max(1, min(64, len(a) // 16384))
+    lo, hi = _column_bounds(a, n_chunks)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _column_bounds(a, n_chunks):  # pragma: no cover - jitted
+    n = a.shape[0]
+    step = (n + n_chunks - 1) // n_chunks
+    los = np.empty((n_chunks, 3))
+    his = np.empty((n_chunks, 3))
+    nans = np.zeros((n_chunks, 3), np.bool_)
+    for c in prange(n_chunks):
+        r0 = c * step
+        for k in range(3):
+            lo = hi = a[min(r0, n - 1), k]
+            bad = False
+            for r in range(r0, min(n, r0 + step)):
+                x = a[r, k]
+                if x < lo:
+                    lo = x
+                elif x > hi:
+                    hi = x
+                elif x != x:
+                    bad = True
+            los[c, k], his[c, k], nans[c, k] = lo, hi, bad or lo != lo
+    lo = los[0].copy()
+    hi = his[0].copy()
+    for c in range(1, n_chunks):
+        for k in range(3):
+            lo[k] = min(lo[k], los[c, k])
+            hi[k] = max(hi[k], his[c, k])
+    for k in range(3):
+        for c in range(n_chunks):
+            if nans[c, k]:
+                lo[k] = hi[k] = np.nan
+    return lo, hi
 
 
 @njit(cache=True, nogil=True, parallel=True)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, ParameterError
-from .core import Mesh
+from .core import Mesh, column_bounds
 from .exchange import obj, ply, stl, threemf
 from .exchange.common import PathLike, counted
 from .stored import (  # noqa: F401  (re-exported: the writers' floor)
@@ -150,9 +150,9 @@ def _check_not_metres(vertices: np.ndarray, faces: np.ndarray, path: Path) -> No
     """A bone under 1 mm long is a file written in metres (or a broken one)."""
     referenced = np.zeros(len(vertices), dtype=bool)
     referenced[faces.ravel()] = True
-    used = vertices if referenced.all() else vertices[referenced]
+    lo, hi = column_bounds(vertices if referenced.all() else vertices[referenced])
     with np.errstate(over="ignore"):  # +-1e308 coordinates: an infinite extent is not small
-        extent = float((used.max(axis=0) - used.min(axis=0)).max())
+        extent = float((hi - lo).max())
     if extent == 0.0:
         raise InputError("all vertices coincide: the mesh has zero extent", path)
     if extent < 1.0:

@@ -155,7 +155,8 @@ def weld_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(invalid="ignore"):  # signalling NaNs in a broken file; reported later
         v = np.ascontiguousarray(corners, dtype=np.float64) + 0.0  # -0.0 -> +0.0
     keys = v.view(np.uint64).reshape(-1, 3)
-    nan = np.flatnonzero(np.isnan(v).any(axis=1))
+    isnan = np.isnan(v)
+    nan = np.flatnonzero(isnan.any(axis=1)) if isnan.any() else np.zeros(0, np.int64)
     if nan.size:  # a NaN equals nothing: give each such corner a key of its own
         keys = keys.copy()
         keys[nan, 0] = _NAN_KEY
