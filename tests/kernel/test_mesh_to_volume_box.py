@@ -347,3 +347,32 @@ def test_malformed_box(box, needle):
 def test_box_is_keyword_only():
     with pytest.raises(TypeError):
         mesh_to_levelset(_sphere(1), 0.5, None, ((0, 0, 0), (2, 2, 2)))  # type: ignore[misc]
+
+
+def _triangle_boxes_numpy(V, F, lo, shp, b, with_sign):
+    """The triangles' boxes by plain NumPy (the kernel's reference)."""
+    va, vb, vc = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    t_min = np.minimum(np.minimum(va, vb), vc)
+    t_max = np.maximum(np.maximum(va, vb), vc)
+    tri_lo = np.maximum(np.ceil(t_min - b) - lo, 0.0)
+    tri_hi = np.minimum(np.floor(t_max + b) - lo, shp - 1.0)
+    lo_i = np.clip(tri_lo[:, 0] - 1, 0, shp[0] - 1).astype(np.int64)
+    hi_i = np.clip(tri_hi[:, 0] + 1, 0, shp[0] - 1).astype(np.int64)
+    hit = np.all(tri_hi >= tri_lo, axis=1)
+    if with_sign:
+        meets = (np.floor(t_max) - lo >= 0) & (np.ceil(t_min) - lo <= shp - 1)
+        hit |= meets.sum(axis=1) >= 2
+    return tri_lo, tri_hi, lo_i, hi_i, hit
+
+
+@pytest.mark.parametrize("with_sign", [True, False])
+def test_triangle_boxes_of_the_whole_box_and_of_sub_boxes(with_sign):
+    rng = np.random.default_rng(3)
+    V = rng.uniform(-20.0, 120.0, size=(5000, 3))
+    F = rng.integers(0, 5000, size=(40_000, 3))
+    for lo, shp in (([0, 0, 0], [100, 100, 100]), ([30, 10, 50], [20, 7, 33])):
+        lo, shp = np.asarray(lo, np.int64), np.asarray(shp, np.int64)
+        got = m2v._triangle_boxes(V, F, lo, shp, 3.0, with_sign)
+        ref = _triangle_boxes_numpy(V, F, lo, shp, 3.0, with_sign)
+        assert all(np.array_equal(g, r) for g, r in zip(got, ref, strict=True))
+        assert 0 < ref[4].sum() < len(F)

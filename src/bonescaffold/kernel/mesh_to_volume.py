@@ -262,6 +262,39 @@ def _slabs(
     return bounds, ptr, tri[order]
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _triangle_boxes(V, F, lo, shp, b, with_sign):  # pragma: no cover - jitted
+    """Per triangle the box indices its band covers (float, clipped to the box), the first and
+    last axis-0 index it may write to (one wider: a crossing along x may land one sample past
+    it) and whether it matters to the box: its band meets the box or, ``with_sign``, its
+    projection along some axis meets the box's footprint across the other two (it crosses
+    rays of the box). ``V`` in the frame's index units, ``lo`` the box's first frame index."""
+    m = F.shape[0]
+    tri_lo = np.empty((m, 3))
+    tri_hi = np.empty((m, 3))
+    lo_i = np.empty(m, np.int64)
+    hi_i = np.empty(m, np.int64)
+    hit = np.empty(m, np.bool_)
+    for t in prange(m):
+        inside = True
+        meets = 0
+        for a in range(3):
+            x0, x1, x2 = V[F[t, 0], a], V[F[t, 1], a], V[F[t, 2], a]
+            mn = min(min(x0, x1), x2)
+            mx = max(max(x0, x1), x2)
+            la = np.float64(lo[a])
+            tl = max(math.ceil(mn - b) - la, 0.0)
+            th = min(math.floor(mx + b) - la, shp[a] - 1.0)
+            tri_lo[t, a] = tl
+            tri_hi[t, a] = th
+            inside &= th >= tl
+            meets += (math.floor(mx) - la >= 0) & (math.ceil(mn) - la <= shp[a] - 1)
+        lo_i[t] = np.int64(min(max(tri_lo[t, 0] - 1.0, 0.0), shp[0] - 1.0))
+        hi_i[t] = np.int64(min(max(tri_hi[t, 0] + 1.0, 0.0), shp[0] - 1.0))
+        hit[t] = inside or (with_sign and meets >= 2)
+    return tri_lo, tri_hi, lo_i, hi_i, hit
+
+
 # ---------------------------------------------------------------------------------------------
 # jitted kernels
 # ---------------------------------------------------------------------------------------------
@@ -701,22 +734,7 @@ def _raster(
     b = band / voxel
     lo = np.asarray(lo, dtype=np.int64).reshape(3)
     shp = np.asarray(shape, dtype=np.int64)
-    va, vb, vc = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    # (elementwise over the three corners: a reduction over a length-3 middle axis is ~10x
-    # slower in NumPy)
-    t_min = np.minimum(np.minimum(va, vb), vc)
-    t_max = np.maximum(np.maximum(va, vb), vc)
-    tri_lo = np.maximum(np.ceil(t_min - b) - lo, 0.0)  # box indices
-    tri_hi = np.minimum(np.floor(t_max + b) - lo, shp - 1.0)
-    # a crossing along x may land one sample past the box: bin one index wider
-    lo_i = np.clip(tri_lo[:, 0] - 1, 0, shp[0] - 1).astype(np.int64)
-    hi_i = np.clip(tri_hi[:, 0] + 1, 0, shp[0] - 1).astype(np.int64)
-    hit = np.all(tri_hi >= tri_lo, axis=1)
-    if with_sign:
-        # a triangle outside the box still crosses the box's rays along an axis where its
-        # projection meets the box's footprint (across the other two axes); only those count
-        meets = (np.floor(t_max) - lo >= 0) & (np.ceil(t_min) - lo <= shp - 1)
-        hit |= meets.sum(axis=1) >= 2
+    tri_lo, tri_hi, lo_i, hi_i, hit = _triangle_boxes(V, F, lo, shp, float(b), with_sign)
     bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
     tris = np.flatnonzero(hit)[tris]
     if rasterised:
