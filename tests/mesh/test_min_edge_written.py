@@ -126,14 +126,16 @@ def test_adversarial_decimation_is_redone_with_the_margin(tmp_path, monkeypatch)
     """Decimation can create edges between min_edge and min_edge + rounding; when float32
     rounding takes one of them below the floor, levelset_to_mesh decimates again with the
     margin. Every result keeps the floor; the redo path must really have been taken."""
+    from bonescaffold.kernel import decimate as dec
+
     roundings: list[float] = []
-    real = v2m.decimate
+    real = dec.decimate
 
     def spy(*args, rounding=0.0, **kw):
         roundings.append(rounding)
         return real(*args, rounding=rounding, **kw)
 
-    monkeypatch.setattr(v2m, "decimate", spy)
+    monkeypatch.setattr(dec, "decimate", spy)  # levelset_to_mesh imports it when decimating
     redone = 0
     for corner in FAR:
         for seed in range(3):

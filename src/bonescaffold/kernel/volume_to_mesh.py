@@ -88,7 +88,6 @@ import numpy as np
 from ..errors import BonescaffoldError, ParameterError
 from ..mesh.core import Mesh
 from ..mesh.stored import shortest_edge
-from .decimate import decimate
 from .levelset import LevelSet
 
 #: relative margin on delta covering float64 rounding of vertex coordinates (~1e-16 relative)
@@ -716,6 +715,8 @@ def levelset_to_mesh(
         verts, faces = contour(ls.values, ls.offset, h, ls.band, iso, delta)
         _assert_floor(verts, faces, min_edge)
     if adaptivity > 0.0:
+        from .decimate import decimate  # its many kernels load only when a mesh is decimated
+
         kw = {"adaptivity": adaptivity, "min_edge": min_edge, "iso": iso}
         dv, df = decimate(verts, faces, ls, **kw)
         if shortest_edge(dv, df, float32=True) < min_edge:  # the same for the new edges
