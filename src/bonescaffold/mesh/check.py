@@ -140,7 +140,8 @@ def check_mesh(
     wv, wf = weld_vertices(verts, faces)
     topo = edge_topology(wf, wv)
     elen = topo.edge_length
-    zero_area = zero_area_faces(wv, wf, coords_safe(wv))
+    safe = coords_safe(wv)
+    zero_area = zero_area_faces(wv, wf, safe)
     short_face = short_edge_faces(wf, topo, elen, min_edge_tol)
     degenerate = zero_area | short_face
     fans = vertex_fans(wf, topo, len(wv))
@@ -150,7 +151,7 @@ def check_mesh(
     n_exact = 0
     if self_intersections and len(wf) > 1:
         found = None
-        if mesh.lattice_voxel is not None and not zero_area.any() and coords_safe(wv):
+        if mesh.lattice_voxel is not None and not zero_area.any() and safe:
             # a marching-cubes mesh: only triangles of one lattice cell can intersect, once its
             # structure is verified (None: it is not; the general test decides)
             found = lattice_intersecting_pairs(wv, wf, mesh.lattice_voxel)

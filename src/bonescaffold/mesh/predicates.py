@@ -332,9 +332,18 @@ def coords_safe(V: np.ndarray) -> bool:
         True when every nonzero ``|V|`` is within [1e-60, 1e60] mm: the float filter and the
         expansion arithmetic are exact there; outside, decide in rational arithmetic.
     """
-    a = np.abs(V)
-    nz = a[a > 0]
-    return bool(nz.size == 0 or (nz.min() >= _SAFE_MIN and nz.max() <= _SAFE_MAX))
+    return bool(_coords_safe(np.ascontiguousarray(V, dtype=np.float64).reshape(-1)))
+
+
+@njit(cache=True, nogil=True)
+def _coords_safe(flat):  # pragma: no cover - jitted
+    """:func:`coords_safe` in one pass that stops at the first unsafe coordinate (a NaN is
+    not nonzero, as NumPy's ``a > 0`` has it)."""
+    for i in range(flat.shape[0]):
+        a = abs(flat[i])
+        if a > 0.0 and not (a >= _SAFE_MIN and a <= _SAFE_MAX):
+            return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------
