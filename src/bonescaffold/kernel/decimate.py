@@ -60,6 +60,7 @@ import numba as nb
 import numpy as np
 
 from ..mesh.adjacency import vertex_faces, vertex_ring
+from ..mesh.core import column_bounds
 from ..mesh.intersection import self_intersecting_pairs
 from .levelset import LevelSet
 from .sampling import trilinear
@@ -116,30 +117,38 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, np
 # ---------------------------------------------------------------------------------------------
 
 
-@nb.njit(cache=True, error_model="numpy")
-def _face_quadrics(pos, faces):
-    """Area-weighted plane quadric per vertex: (a2, ab, ac, ad, b2, bc, bd, c2, cd, d2)."""
-    Q = np.zeros((pos.shape[0], 10))
-    for f in range(faces.shape[0]):
+@nb.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _face_quadrics(pos, faces, ptr, vf):  # pragma: no cover - jitted
+    """Area-weighted plane quadric per vertex: (a2, ab, ac, ad, b2, bc, bd, c2, cd, d2).
+
+    Each face's plane (unit normal, offset, half its cross product's length as the weight;
+    none for a zero cross product) once, in parallel; then each vertex sums the terms of its
+    faces in increasing face order (``ptr``, ``vf``: :func:`vertex_faces`), the order of a
+    serial pass over the faces, so the sums are bit for bit the same."""
+    m = faces.shape[0]
+    plane = np.empty((m, 5))
+    has = np.empty(m, np.bool_)
+    for f in nb.prange(m):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         nx, ny, nz = _tri_cross(
-            pos[a, 0],
-            pos[a, 1],
-            pos[a, 2],
-            pos[b, 0],
-            pos[b, 1],
-            pos[b, 2],
-            pos[c, 0],
-            pos[c, 1],
-            pos[c, 2],
-        )
+            pos[a, 0], pos[a, 1], pos[a, 2],
+            pos[b, 0], pos[b, 1], pos[b, 2],
+            pos[c, 0], pos[c, 1], pos[c, 2],
+        )  # fmt: skip
         ln = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if ln == 0.0:
-            continue
-        nx, ny, nz = nx / ln, ny / ln, nz / ln
-        d = -(nx * pos[a, 0] + ny * pos[a, 1] + nz * pos[a, 2])
-        w = 0.5 * ln
-        for v in (a, b, c):
+        has[f] = ln != 0.0
+        if has[f]:
+            nx, ny, nz = nx / ln, ny / ln, nz / ln
+            plane[f, 0] = 0.5 * ln
+            plane[f, 1], plane[f, 2], plane[f, 3] = nx, ny, nz
+            plane[f, 4] = -(nx * pos[a, 0] + ny * pos[a, 1] + nz * pos[a, 2])
+    Q = np.zeros((pos.shape[0], 10))
+    for v in nb.prange(pos.shape[0]):
+        for x in range(ptr[v], ptr[v + 1]):
+            f = vf[x]
+            if not has[f]:
+                continue
+            w, nx, ny, nz, d = plane[f, 0], plane[f, 1], plane[f, 2], plane[f, 3], plane[f, 4]
             Q[v, 0] += w * nx * nx
             Q[v, 1] += w * nx * ny
             Q[v, 2] += w * nx * nz
@@ -928,21 +937,27 @@ def _face_errors(verts: np.ndarray, faces: np.ndarray, ls: LevelSet, iso: float)
     return _face_errors_nb(ls.values, off, ls.voxel, ls.band, iso, verts, faces)
 
 
-@nb.njit(cache=True, error_model="numpy")
-def _face_errors_nb(values, off, h, band, iso, pos, F):
+@nb.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _face_errors_nb(values, off, h, band, iso, pos, F):  # pragma: no cover - jitted
     out = np.empty(F.shape[0])
-    for f in range(F.shape[0]):
+    for f in nb.prange(F.shape[0]):
         out[f] = _face_err(values, off, h, band, iso, pos, F[f, 0], F[f, 1], F[f, 2])
     return out
 
 
-def _blocks(verts: np.ndarray, n_blocks: int, shift: float) -> np.ndarray:
-    """Block id of every vertex: slabs of equal vertex count along the longest extent, the
-    boundaries moved by ``shift`` of a slab."""
-    axis = int(np.argmax(verts.max(axis=0) - verts.min(axis=0)))
+def _vertex_ranks(verts: np.ndarray) -> np.ndarray:
+    """Rank of every vertex along the longest extent (ties in index order)."""
+    lo, hi = column_bounds(verts)
+    axis = int(np.argmax(hi - lo))
     rank = np.empty(len(verts), dtype=np.int64)
     rank[np.argsort(verts[:, axis], kind="stable")] = np.arange(len(verts))
-    return np.floor(rank * (n_blocks / max(len(verts), 1)) + shift).astype(np.int64)
+    return rank
+
+
+def _blocks(rank: np.ndarray, n_blocks: int, shift: float) -> np.ndarray:
+    """Block id of every vertex, given its :func:`_vertex_ranks`: slabs of equal vertex count
+    along the longest extent, the boundaries moved by ``shift`` of a slab."""
+    return np.floor(rank * (n_blocks / max(len(rank), 1)) + shift).astype(np.int64)
 
 
 def _run_blocks(bstart, border, seg_lo, seg_hi, levels, mesh, adj, flags, guard) -> None:
@@ -972,16 +987,16 @@ def _decimate_once(
     ``min_edge`` here is the floor for new edges, margin included (see :func:`decimate`)."""
     nv = len(verts)
     F = faces.copy()
+    ptr, pool0 = vertex_faces(F, nv)
     mesh = (
         verts.copy(),
         F,
         np.ones(len(F), dtype=np.bool_),  # face alive
         np.ones(nv, dtype=np.bool_),  # vertex alive
-        _face_quadrics(verts, F),
+        _face_quadrics(verts, F, ptr, pool0),
         np.arange(nv, dtype=np.int64),  # collapsed into
         _face_errors(verts, F, ls, iso),  # distance of each face (centroid) to the surface
     )
-    ptr, pool0 = vertex_faces(F, nv)
     vstart, vcount = ptr[:-1].copy(), np.diff(ptr)
     dirty = np.ones(nv, dtype=np.bool_)
     mincost = np.zeros(nv)
@@ -1004,8 +1019,9 @@ def _decimate_once(
     # half a slab (the old seams are inside blocks now)
     n_blocks = max(1, min(N_BLOCKS, nv // 2000))
     pool, end = pool0, len(pool0)
+    rank = _vertex_ranks(verts) if n_blocks > 1 else None
     for shift in (0.0, 0.5) if n_blocks > 1 else ():
-        block = _blocks(verts, n_blocks, shift)
+        block = _blocks(rank, n_blocks, shift)
         seam = _seam_vertices(F, mesh[2], block, locked)
         border = np.argsort(block, kind="stable")
         bstart = np.searchsorted(block[border], np.arange(block.max() + 2))
