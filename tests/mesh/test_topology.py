@@ -70,3 +70,22 @@ def test_kernel_meshes_agree_with_the_union_find():
         mesh = levelset_to_mesh(ls)
         v, f, topo, corners = _tables(mesh.vertices, mesh.faces)
         assert np.array_equal(vertex_fans(f, topo, len(v)), _union_find_fans(f, topo, len(v)))
+
+
+def test_duplicate_faces_count_every_repeat_of_a_vertex_set():
+    """Every face whose vertex multiset occurred before counts once, whatever its order or
+    orientation; the count is a brute-force one's."""
+    from bonescaffold.mesh.topology import duplicate_faces
+
+    rng = np.random.default_rng(5)
+    f = rng.integers(0, 60, size=(30_000, 3))  # many repeats among 60 vertices
+    f[:100] = f[100:200][:, [2, 0, 1]]  # rotated copies
+    f[200:250] = f[300:350][:, ::-1]  # reversed copies
+    f[400:420, 1] = f[400:420, 0]  # repeated corners
+    seen, brute = set(), 0
+    for row in f:
+        key = tuple(sorted(row.tolist()))
+        brute += key in seen
+        seen.add(key)
+    assert duplicate_faces(f, 60) == brute > 1000
+    assert duplicate_faces(f[:0], 60) == 0
