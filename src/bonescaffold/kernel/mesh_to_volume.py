@@ -885,7 +885,8 @@ def mesh_to_levelset(
     The box is the bounds of the mesh's (used) vertices grown by ``band`` + 1 voxel, on the
     world lattice ``x = (offset + ijk) * voxel``, or the index box ``box``. Values are the
     exact Euclidean distance to the cleaned triangles (below) within the band, ±band beyond
-    it; float32.
+    it; float32. The distance is the closest-point transform's
+    (:func:`bonescaffold.kernel.closest_point.band_distance`).
 
     The sign is made robust for real segmentation meshes (small holes, duplicate faces,
     several shells, inconsistent orientation) in five steps:
@@ -908,6 +909,10 @@ def mesh_to_levelset(
        outside, and a shell that is inside-out as a whole is still a solid.
     4. **Vote.** A ray whose total winding at the far end of the box is not zero passed
        through a hole and abstains; the remaining axes decide by majority, a tie by all three.
+       A closed mesh (after step 2 every edge has two faces and is traversed once each way)
+       has a winding number everywhere, which the z axis alone counts exactly: its crossings
+       are the only ones counted and there is no vote (a z ray that did not close all the
+       same would bring the vote back).
     5. **Far regions** (only when some ray abstained). Samples a band away from every
        triangle that are 6-neighbours have no surface between them, so each connected far
        region has one sign: samples with a weak vote (an abstention or a split) take the sign
@@ -915,10 +920,10 @@ def mesh_to_levelset(
 
     **Sub-box** (``box`` given). Only the box is computed, and every value (the sign
     included) is bit-identical to computing on the mesh's box and cropping (``resize``);
-    samples of the box outside the mesh's box are background (+band). The arithmetic is done
-    in the mesh box's index frame, so distances are the same floating-point operations (the
-    distance loop's padding to whole vectors is laid out on the mesh box's columns before it
-    is cut to the box); along each axis, the crossings before the box land on its first
+    samples of the box outside the mesh's box are background (+band). Distances are computed
+    in the world lattice's index units, the crossings in the mesh box's index frame, so both
+    are the same floating-point operations in any box; along each axis, the crossings before
+    the box land on its first
     sample and those beyond it are summed per ray into the ray's total, so winding numbers
     and abstentions are those of the whole rays; triangles whose projection misses the box's
     footprint along an axis are skipped for that axis. Step 5 needs the far regions of the
