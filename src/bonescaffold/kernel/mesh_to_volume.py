@@ -734,9 +734,6 @@ def _raster(
     b = band / voxel
     lo = np.asarray(lo, dtype=np.int64).reshape(3)
     shp = np.asarray(shape, dtype=np.int64)
-    tri_lo, tri_hi, lo_i, hi_i, hit = _triangle_boxes(V, F, lo, shp, float(b), with_sign)
-    bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
-    tris = np.flatnonzero(hit)[tris]
     if rasterised:
         dist = np.full(int(np.prod(shp)), b * b, dtype=np.float32)
     else:  # the band² beyond the band, as the raster initialises it
@@ -755,7 +752,10 @@ def _raster(
         wind = np.zeros((1, 1), dtype=np.int8)
         over = [none] * 3
     frm = np.asarray(frame, dtype=np.int64)
-    if rasterised or with_sign:
+    if rasterised or with_sign:  # the triangles binned into slabs, then rasterised
+        tri_lo, tri_hi, lo_i, hi_i, hit = _triangle_boxes(V, F, lo, shp, float(b), with_sign)
+        bounds, ptr, tris = _slabs(tri_lo[hit], tri_hi[hit], lo_i[hit], hi_i[hit], int(shp[0]))
+        tris = np.flatnonzero(hit)[tris]
         _rasterise(V, F, bounds, ptr, tris, frm, lo, shp, b, dist, wind,
                    *(o.reshape(-1) for o in over), rasterised, with_sign, all_axes)  # fmt: skip
     dist = dist.reshape(shape)

@@ -76,7 +76,7 @@ class Mesh:
             return 0.0
         v = np.ascontiguousarray(self.vertices, dtype=np.float64)
         # Centre on the bounding box to keep the sum well conditioned far from the origin.
-        lo, hi = column_bounds(v)
+        lo, hi = self.bounds
         c = 0.5 * (lo + hi)
         f = np.ascontiguousarray(self.faces, dtype=np.int64)
         return float(_signed_volume6(v, f, c)) / 6.0
