@@ -4,8 +4,10 @@ Every control is bound to one recipe key. Moving a control edits the recipe (val
 once; a refused value is shown next to the control and changes nothing) and queues a
 computation on the one engine worker, latest wins: while a slider moves, at the draft voxel;
 once it has rested for ``settle_s``, at the recipe's voxel. The last good result stays drawn
-until a new one is complete. Clicks on the scene arrive as rays and are intersected with the
-full-resolution bone here (:mod:`bonescaffold.app.picking`).
+until a new one is complete. The edited bodies are drawn first; the rest of the design (porous
+bodies, evaluation) waits ``paint_s`` so that the browser, which shares the machine's cores with
+the engine, draws them before the engine takes those cores again. Clicks on the scene arrive as
+rays and are intersected with the full-resolution bone here (:mod:`bonescaffold.app.picking`).
 """
 
 from __future__ import annotations
@@ -74,21 +76,41 @@ class Binding:
     dragging: bool = False  # a slider: its values come while it moves
 
 
+def _same_drawing(a: tuple, b: tuple) -> bool:
+    """Two ``(engine mesh, budget, colour, section)`` keys draw the same: the same mesh object
+    (meshes are never changed in place), budget, colour and section plane."""
+    return a[0] is b[0] and a[1:] == b[1:]
+
+
 class StudioApp:
     """The studio served on ``host:port`` (127.0.0.1 by default)."""
 
     def __init__(
-        self, studio: Studio, *, host: str = "127.0.0.1", port: int = 8080, settle_s: float = 0.25
+        self,
+        studio: Studio,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        settle_s: float = 0.25,
+        paint_s: float = 0.3,
     ) -> None:
         import viser
 
         self.studio = studio
         self.settle_s = settle_s
+        self.paint_s = paint_s
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self.server.scene.set_up_direction("+z")
         # shadows cost a second render pass per frame and say nothing about the fit
         self.server.scene.configure_default_lights(cast_shadow=False)
+        # no image-based lighting: sampling the environment map is most of each frame's cost
+        # in a software renderer (WebGL without a GPU), and a sky/ground fill light shows the
+        # bone's relief as well
+        self.server.scene.configure_environment_map(hdri=None)
+        self.server.scene.add_light_hemisphere(
+            "/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100), intensity=1.5
+        )
         self.worker = LatestWins(on_error=self._job_failed)
         self._lock = threading.RLock()  # the studio's recipe/history between GUI threads
         self._timer: threading.Timer | None = None
@@ -103,6 +125,8 @@ class StudioApp:
         self._bindings: list[Binding] = []
         self._nodes: dict[str, Any] = {}
         self._drawn_meshes: dict[str, tuple] = {}  # node -> (engine mesh, budget, drawn mesh)
+        self._sent: dict[str, tuple] = {}  # node -> (engine mesh, budget, colour, section)
+        self._porous_for: dict[str, Any] = {}  # body -> the solid its drawn porous body is of
         self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
         self._handles: dict[str, Any] = {}  # the ROI end points' drag handles
         self._export_to: str | None = None  # an output folder asked for, written after a design
@@ -947,6 +971,8 @@ class StudioApp:
         def on_meshes(prev: Preview) -> None:
             if studio is self.studio:  # (not a case closed meanwhile)
                 self._draw_solids(prev)
+                if not prev.draft:  # (a draft's next value should not wait)
+                    self._yield_to_paint(superseded)
 
         try:
             prev = studio.compute(
@@ -985,6 +1011,14 @@ class StudioApp:
             (time.time(), f"{'draft' if prev.draft else 'final'} {time.perf_counter() - t0:.3f}")
         )
 
+    def _yield_to_paint(self, superseded: Callable[[], bool]) -> None:
+        """Wait up to ``paint_s`` (less once a newer edit arrives) after meshes were sent:
+        the browser draws on the same cores, with software WebGL a frame there takes a few
+        tenths of a second, and the engine's next stages would slow it to twice that."""
+        end = time.monotonic() + self.paint_s
+        while not superseded() and time.monotonic() < end:
+            time.sleep(0.01)
+
     def _job_failed(self, exc: BaseException) -> None:
         self.status.content = (
             f"**internal error** (the last good design stays on screen): {_md(repr(exc))}"
@@ -1012,7 +1046,17 @@ class StudioApp:
 
     def _draw_solids_now(self, prev: Preview) -> None:
         for b, m in prev.solids.items():
-            self._mesh_node(f"solid/{b}", m, BODY_RGB[b], self.show_solid.value)
+            porous = self._nodes.get(f"porous/{b}")
+            if porous is not None and self._porous_for.get(b) is not m:
+                # the porous body drawn was made from the body's previous shape: the new solid
+                # stands in for it until its own porous body arrives
+                porous.visible = False
+                visible = self.show_solid.value or self.show_porous.value
+            elif porous is not None:
+                visible = self.show_solid.value and not self.show_porous.value
+            else:
+                visible = self.show_solid.value
+            self._mesh_node(f"solid/{b}", m, BODY_RGB[b], visible)
         for b in ("a", "b"):
             if b not in prev.solids:
                 node = self._nodes.pop(f"solid/{b}", None)
@@ -1036,6 +1080,7 @@ class StudioApp:
                     node.remove()
                 continue
             self._mesh_node(f"porous/{b}", m, POROUS_RGB[b], self.show_porous.value)
+            self._porous_for[b] = prev.solids.get(b)
         # a porous body replaces its solid in the view
         for b in prev.porous:
             node = self._nodes.get(f"solid/{b}")
@@ -1043,15 +1088,30 @@ class StudioApp:
                 node.visible = self.show_solid.value and not self.show_porous.value
 
     def _mesh_node(self, name: str, m, rgb, visible: bool) -> None:
-        m = self._clipped(self._drawn(name, m))
+        """Draw engine mesh ``m`` as scene node ``name``; a mesh already drawn there with the
+        same budget, colour and section is not sent again (only its visibility)."""
+        plane = self._clip_plane()
+        sent = (m, self.studio.display_triangles, tuple(rgb), plane)
+        node = self._nodes.get(name)
+        held = self._sent.get(name)
+        if node is not None and held is not None and _same_drawing(held, sent):
+            if node.visible != visible:
+                node.visible = visible
+            return
+        view = self._drawn(name, m)
+        if plane is not None:
+            from .section import clip_mesh
+
+            view = clip_mesh(view, np.asarray(plane[0]), np.asarray(plane[1]))
         self._nodes[name] = self.server.scene.add_mesh_simple(
             f"/{name}",
-            m.vertices.astype(np.float32),
-            m.faces.astype(np.uint32),
+            view.vertices.astype(np.float32),
+            view.faces.astype(np.uint32),
             color=rgb,
             visible=visible,
-            side="double" if self.clip_on.value else "front",
+            side="double" if plane is not None else "front",
         )
+        self._sent[name] = sent
 
     def _drawn(self, name: str, m):
         """``m`` reduced to the display budget, reduced once per mesh and budget."""
@@ -1063,11 +1123,10 @@ class StudioApp:
         self._drawn_meshes[name] = (m, budget, view)
         return view
 
-    def _clipped(self, m):
+    def _clip_plane(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+        """The cross-section's plane (a point and the normal, mm), None when it is off."""
         if not self.clip_on.value:
-            return m
-        from .section import clip_mesh
-
+            return None
         ax = "xyz".index(self.clip_axis.value)
         lo, hi = self.studio.bone.vertices.min(axis=0), self.studio.bone.vertices.max(axis=0)
         r = self.studio.recipe.roi
@@ -1077,7 +1136,15 @@ class StudioApp:
         at = a + (b - a) * self.clip_at.value / 100.0
         normal = np.zeros(3)
         normal[ax] = 1.0
-        return clip_mesh(m, at * normal, normal)
+        return tuple(float(x) for x in at * normal), tuple(float(x) for x in normal)
+
+    def _clipped(self, m):
+        plane = self._clip_plane()
+        if plane is None:
+            return m
+        from .section import clip_mesh
+
+        return clip_mesh(m, np.asarray(plane[0]), np.asarray(plane[1]))
 
     def _on_detail(self, event) -> None:
         with self._draw_lock:
