@@ -61,3 +61,28 @@ def test_the_default_budget_reduces_the_phantom_bone():
 def test_a_negative_budget_is_refused():
     with pytest.raises(ParameterError, match="max_triangles"):
         display_mesh(_sphere(2), max_triangles=-1)
+
+
+def test_reductions_from_two_threads_give_what_each_gives_alone():
+    """The library keeps its working mesh in globals: the engine thread and a page event
+    reducing at once must not mix their meshes."""
+    import threading
+
+    a = _sphere(6)
+    tm = trimesh.creation.capsule(height=30.0, radius=8.0, count=[160, 160])
+    b = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+    alone = [display_mesh(m, max_triangles=4000) for m in (a, b)]
+    for _ in range(4):
+        out: list = [None, None]
+
+        def run(i, m, out=out):
+            out[i] = display_mesh(m, max_triangles=4000)
+
+        threads = [threading.Thread(target=run, args=(i, m)) for i, m in enumerate((a, b))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for got, want in zip(out, alone, strict=True):
+            assert np.array_equal(got.faces, want.faces)
+            assert np.array_equal(got.vertices, want.vertices)

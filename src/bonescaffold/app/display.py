@@ -10,16 +10,22 @@ every written file use the full-resolution meshes; nothing drawn is ever measure
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from ..errors import ParameterError
 from ..mesh.core import Mesh
 
 #: the default budget, triangles per drawn mesh (0: every mesh drawn as it is)
-DISPLAY_TRIANGLES = 50_000
+DISPLAY_TRIANGLES = 25_000
 
 #: the budgets offered in the View tab (0: full detail)
-DISPLAY_CHOICES = (0, 400_000, 200_000, 100_000, 50_000)
+DISPLAY_CHOICES = (0, 400_000, 200_000, 100_000, 50_000, 25_000)
+
+#: fast_simplification keeps its working mesh in C++ globals: two reductions at once (the
+#: studio's engine thread and a page event) would corrupt each other's results
+_SIMPLIFY_LOCK = threading.Lock()
 
 
 def display_mesh(mesh: Mesh, max_triangles: int = DISPLAY_TRIANGLES) -> Mesh:
@@ -40,7 +46,8 @@ def display_mesh(mesh: Mesh, max_triangles: int = DISPLAY_TRIANGLES) -> Mesh:
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int32)
     reduction = 1.0 - max_triangles / mesh.n_faces
-    v_out, f_out = fast_simplification.simplify(v, f, target_reduction=reduction)
+    with _SIMPLIFY_LOCK:
+        v_out, f_out = fast_simplification.simplify(v, f, target_reduction=reduction)
     f_out = np.asarray(f_out, dtype=np.int64)
     ok = (f_out[:, 0] != f_out[:, 1]) & (f_out[:, 1] != f_out[:, 2]) & (f_out[:, 0] != f_out[:, 2])
     return Mesh(np.asarray(v_out, dtype=np.float64), f_out[ok], name=mesh.name)
