@@ -89,3 +89,26 @@ def test_the_paint_window_waits_unless_a_newer_edit_waits(app):
         assert time.monotonic() - t >= 0.4
     finally:
         app.paint_s = 0.0
+
+
+def test_a_mesh_reduced_as_it_was_made_is_the_one_drawn(app):
+    from bonescaffold.app.display import display_mesh
+
+    bone = app.studio.bone  # above the budget: reduced
+    mesh = _moved(bone)
+    app._reduce_soon("solid/x", mesh)
+    pending = app._pending["solid/x"]
+    assert pending[0] is mesh
+    view = app._drawn("solid/x", mesh)
+    assert "solid/x" not in app._pending
+    assert view is pending[2].result()
+    assert view.n_faces == display_mesh(mesh, app.studio.display_triangles).n_faces
+    # a mesh within the budget is drawn as it is: nothing to start
+    small = app.studio.last.solids["b"]
+    app._reduce_soon("solid/y", small)
+    assert "solid/y" not in app._pending
+    # a pending reduction of another mesh is not taken for this one
+    app._reduce_soon("solid/x", _moved(mesh))
+    again = app._drawn("solid/x", _moved(bone))
+    assert again.n_faces <= app.studio.display_triangles
+    app._drawn_meshes.pop("solid/x")

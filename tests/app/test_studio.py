@@ -257,11 +257,14 @@ def test_compute_gives_one_mesh_per_body(computed, coarse):
 
 def test_an_unchanged_recipe_is_served_warm(computed):
     s, first = computed
-    seen = []
-    again = s.compute(on_meshes=seen.append)
+    seen, each = [], []
+    again = s.compute(on_meshes=seen.append, on_mesh=lambda node, m: each.append((node, m)))
     assert again.complete
     assert again.stages == []  # nothing ran again
     assert seen == [again]
+    # each body's mesh, as it was made (this recipe has no porous bodies)
+    assert [n for n, _ in each] == ["solid/a", "solid/b"]
+    assert all(m is again.solids[n[-1]] for n, m in each)
     assert s.last is again
     for b in ("a", "b"):
         np.testing.assert_array_equal(again.solids[b].vertices, first.solids[b].vertices)

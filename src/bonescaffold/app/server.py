@@ -16,6 +16,7 @@ import re
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,6 +127,10 @@ class StudioApp:
         self._nodes: dict[str, Any] = {}
         self._drawn_meshes: dict[str, tuple] = {}  # node -> (engine mesh, budget, drawn mesh)
         self._sent: dict[str, tuple] = {}  # node -> (engine mesh, budget, colour, section)
+        # meshes are reduced for display on their own thread as soon as the engine makes them,
+        # while it goes on with the next body (node -> (engine mesh, budget, future))
+        self._reducer = ThreadPoolExecutor(1, thread_name_prefix="display")
+        self._pending: dict[str, tuple] = {}
         self._porous_for: dict[str, Any] = {}  # body -> the solid its drawn porous body is of
         self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
         self._handles: dict[str, Any] = {}  # the ROI end points' drag handles
@@ -150,6 +155,7 @@ class StudioApp:
         if self._timer is not None:
             self._timer.cancel()
         self.worker.stop()
+        self._reducer.shutdown(wait=True, cancel_futures=True)
         self.server.stop()
 
     # GUI -----------------------------------------------------------------------------------
@@ -981,6 +987,7 @@ class StudioApp:
                 superseded=lambda: superseded() or studio is not self.studio,
                 on_stage=on_stage,
                 on_meshes=on_meshes,
+                on_mesh=self._reduce_soon,
             )
         except Superseded:
             return
@@ -1114,14 +1121,32 @@ class StudioApp:
         self._sent[name] = sent
 
     def _drawn(self, name: str, m):
-        """``m`` reduced to the display budget, reduced once per mesh and budget."""
+        """``m`` reduced to the display budget, reduced once per mesh and budget (or taken
+        from the reduction :meth:`_reduce_soon` started)."""
         budget = self.studio.display_triangles
         held = self._drawn_meshes.get(name)
         if held is not None and held[0] is m and held[1] == budget:
             return held[2]
-        view = display_mesh(m, budget)
+        with self._draw_lock:
+            pending = self._pending.pop(name, None)
+        if pending is not None and pending[0] is m and pending[1] == budget:
+            view = pending[2].result()
+        else:
+            view = display_mesh(m, budget)
         self._drawn_meshes[name] = (m, budget, view)
         return view
+
+    def _reduce_soon(self, name: str, m) -> None:
+        """Start reducing engine mesh ``m`` for node ``name`` in the background (the engine's
+        thread calls this as each mesh is made; :meth:`_drawn` collects it)."""
+        budget = self.studio.display_triangles
+        if budget == 0 or m.n_faces <= budget:
+            return
+        with self._draw_lock:
+            held = self._drawn_meshes.get(name)
+            if held is not None and held[0] is m and held[1] == budget:
+                return
+            self._pending[name] = (m, budget, self._reducer.submit(display_mesh, m, budget))
 
     def _clip_plane(self) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
         """The cross-section's plane (a point and the normal, mm), None when it is off."""

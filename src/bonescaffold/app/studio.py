@@ -244,6 +244,7 @@ class Studio:
         superseded: Callable[[], bool] = lambda: False,
         on_stage: Callable[[str], None] | None = None,
         on_meshes: Callable[[Preview], None] | None = None,
+        on_mesh: Callable[[str, Mesh], None] | None = None,
         evaluate: bool = True,
     ) -> Preview:
         """Run the engine on ``recipe`` (default the current one) and return what to draw.
@@ -251,7 +252,9 @@ class Studio:
         ``draft``: at :attr:`draft_voxel` when that is coarser than the recipe's, without the
         porous conversion and the evaluation (a preview while a control moves). Between
         stages the computation stops (raises :class:`Superseded`) when ``superseded()`` says
-        a newer edit waits. ``on_meshes`` is called as soon as the solid bodies are meshed.
+        a newer edit waits. ``on_meshes`` is called as soon as the solid bodies are meshed;
+        ``on_mesh(node, mesh)`` as soon as each mesh is (``solid/a``, ``porous/b``, …), while
+        the engine goes on with the next one.
         A refusal of the engine is recorded in :attr:`refusal` and raised; the last good
         preview stays in :attr:`last`.
         """
@@ -284,6 +287,8 @@ class Studio:
                 prev.plane = (bodies.plane.point.tolist(), bodies.plane.normal.tolist())
             for b in run.bodies:
                 prev.solids[b] = step(f"solid_mesh_{b}")
+                if on_mesh is not None:
+                    on_mesh(f"solid/{b}", prev.solids[b])
             prev.seconds = prev.solids_seconds = time.perf_counter() - t0
             if on_meshes is not None:
                 on_meshes(prev)
@@ -293,6 +298,8 @@ class Studio:
                 for b in run.bodies:
                     if b in run.porous:
                         prev.porous[b] = step(f"porous_mesh_{b}")
+                        if on_mesh is not None:
+                            on_mesh(f"porous/{b}", prev.porous[b])
                 for b in run.bodies:
                     if b in run.porous:
                         prev.evaluation[b] = step(f"evaluation_{b}")
