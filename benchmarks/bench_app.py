@@ -17,9 +17,13 @@ hands it over) and the end of the second animation frame after it, when three.js
 it. Times
 are medians over ``--reps`` edits, each with a different value.
 
-    .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3] [--detail 50000 0]
+    .venv/bin/python benchmarks/bench_app.py [--voxels 0.3 0.2] [--reps 3] [--detail 25000 0]
+        [--paint-s 0.3 0]
 
 ``--detail``: the display budgets compared (triangles per drawn mesh, 0: full detail).
+``--paint-s``: the paint windows compared (seconds the engine leaves the browser after sending
+the edited bodies, before the rest of the design; 0: none). The machine check of
+``machine.py`` is printed from before and after the runs.
 """
 
 from __future__ import annotations
@@ -125,7 +129,7 @@ def _one_edit(app, page, aria: str, nth: int, key: str, step: float):
     }
 
 
-def bench_voxel(voxel: float, reps: int, chromium: str, detail: int) -> list[tuple]:
+def bench_voxel(voxel: float, reps: int, chromium: str, detail: int, paint_s: float) -> list[tuple]:
     from playwright.sync_api import sync_playwright
 
     from bonescaffold.app.server import StudioApp
@@ -143,13 +147,15 @@ def bench_voxel(voxel: float, reps: int, chromium: str, detail: int) -> list[tup
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.add_init_script(MARK_FRAMES)
             studio = Studio.open(work, "demo.toml", display_triangles=detail)
-            app = StudioApp(studio, port=_free_port())
+            app = StudioApp(studio, port=_free_port(), paint_s=paint_s)
             t_up = time.time() * 1000.0
             try:
                 page.goto(app.url)
                 _wait(lambda: _painted_after(page, 0, "/bone") is not None, 120, "the bone")
                 first = _painted_after(page, 0, "/bone") - t_up
-                rows.append((voxel, detail, "first page (bone drawn)", {"seen": first / 1000.0}))
+                rows.append(
+                    (voxel, detail, paint_s, "first page (bone drawn)", {"seen": first / 1000.0})
+                )
                 _wait(
                     lambda: app.studio.last is not None and app.worker.idle(0.01), 600, "the design"
                 )
@@ -160,7 +166,7 @@ def bench_voxel(voxel: float, reps: int, chromium: str, detail: int) -> list[tup
                 for name, (aria, nth, key, step) in edits.items():
                     runs = [_one_edit(app, page, aria, nth, key, step) for _ in range(reps)]
                     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-                    rows.append((voxel, detail, name, med))
+                    rows.append((voxel, detail, paint_s, name, med))
             finally:
                 app.stop()
                 browser.close()
@@ -170,7 +176,10 @@ def bench_voxel(voxel: float, reps: int, chromium: str, detail: int) -> list[tup
 def main() -> None:
     import shutil
 
+    from machine import cpu_check, describe
+
     from bonescaffold.app.display import DISPLAY_TRIANGLES
+    from bonescaffold.app.server import PAINT_S
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.3, 0.2])
@@ -179,24 +188,33 @@ def main() -> None:
         "--detail", type=int, nargs="+", default=[DISPLAY_TRIANGLES, 0],
         help="the studio's display budgets, triangles per drawn mesh (0: full detail)",
     )  # fmt: skip
+    ap.add_argument(
+        "--paint-s", type=float, nargs="+", default=[PAINT_S],
+        help="the paint windows compared, seconds (0: the engine goes on at once)",
+    )  # fmt: skip
     args = ap.parse_args()
     chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    before = cpu_check()
     rows = []
     for v in args.voxels:
         for detail in args.detail:
-            rows += bench_voxel(v, args.reps, chromium, detail)
+            for paint_s in args.paint_s:
+                rows += bench_voxel(v, args.reps, chromium, detail, paint_s)
+    after = cpu_check()
+    print("before: " + describe(before))
+    print("after:  " + describe(after))
     print(
-        "| voxel (mm) | drawn per mesh | what | on screen (s) "
+        "| voxel (mm) | drawn per mesh | paint window (s) | what | on screen (s) "
         "| at the server: edit → mesh sent (s) "
         "| sent → painted (s) | engine to the mesh (s) | whole design (s) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
-    for v, detail, what, m in rows:
+    print("|---|---|---|---|---|---|---|---|---|")
+    for v, detail, paint_s, what, m in rows:
         cells = [
             f"{m[k]:.2f}" if k in m else "" for k in ("seen", "server", "paint", "engine", "whole")
         ]
         drawn = f"≤ {detail // 1000} k triangles" if detail else "full detail"
-        print(f"| {v:g} | {drawn} | {what} | " + " | ".join(cells) + " |")
+        print(f"| {v:g} | {drawn} | {paint_s:g} | {what} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

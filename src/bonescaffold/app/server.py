@@ -30,6 +30,10 @@ from .studio import Preview, Studio, Superseded
 from .workdir import list_inputs, save_upload
 from .worker import LatestWins
 
+#: seconds the engine waits after sending the edited bodies before the rest of the design: about
+#: one frame of software WebGL, which is what a browser on the engine's own cores draws with
+PAINT_S = 0.3
+
 BONE_RGB = (232, 222, 200)
 BODY_RGB = {"a": (66, 135, 245), "b": (245, 146, 56)}
 POROUS_RGB = {"a": (36, 96, 200), "b": (214, 110, 30)}
@@ -93,7 +97,7 @@ class StudioApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         settle_s: float = 0.25,
-        paint_s: float = 0.3,
+        paint_s: float = PAINT_S,
     ) -> None:
         import viser
 
