@@ -7,12 +7,16 @@ Each body ``i`` can reach ``R_i = envelope − shadow_i``. With ``F`` the body i
   (the paper's criss-cross extensions);
 * ``L  = (R_L − F0) − sweep(F0, d_L)``: the rest of L's reach, minus whatever would make it
   strike the seated F on its way in along ``d_L``;
-* ``F  = R_F − L``: F takes back all it can reach that L did not take.
+* ``F  = R_F − (L + gap)``: F takes back all it can reach that L did not take, up to
+  ``GAP_VOXELS`` from L.
 
-The bodies are disjoint by construction; F avoids the bone (it lies in R_F) and goes in first;
-L avoids the bone (it lies in R_L) and the seated F (what F took back lies in
-sweep(F0, d_L), whose sweep is itself, which L avoids); and F ∪ L ⊇ R_F, so the two bodies
-fill at least as much as the better single approach.
+The bodies are disjoint by construction, ``GAP_VOXELS`` apart; F avoids the bone (it lies in
+R_F) and goes in first; L avoids the bone (it lies in R_L) and the seated F (what F took back
+lies in sweep(F0, d_L) grown by the gap, whose sweep is itself, which L avoids); and F ∪ L
+covers R_F but for the gap along L's surface, so the two bodies fill as much as the better
+single approach, less that slit. Without the gap F would end on L's surface exactly, and L
+slides along that surface on its way in (the sides of a sweep along d_L are parallel to d_L):
+two meshes of one surface sliding along each other overlap by their sampling error.
 """
 
 from __future__ import annotations
@@ -177,9 +181,13 @@ def split_bodies(
     )  # fmt: skip
     late = LevelSet(late, envelope.offset.copy(), h, band)
     late, _ = drop_small_components(late, min_fragment_mm3, inplace=True)
+    # F takes back what L did not take, but not up to L's surface: where the two would share
+    # it, L slides along it on its way in (the sides of F0's sweep are parallel to d_L), and
+    # two meshes of one surface sliding along each other overlap by their sampling error
     early = _minus_all(
-        envelope.values, sub[first], late.values, late.values, np.float32(0.0), np.float32(band)
-    )
+        envelope.values, sub[first], late.values, late.values, np.float32(GAP_VOXELS * h),
+        np.float32(band),
+    )  # fmt: skip
     early = LevelSet(early, envelope.offset.copy(), h, band)
     early, _ = drop_small_components(early, min_fragment_mm3, inplace=True)
     bodies = {first: early, later: late}

@@ -30,7 +30,7 @@ from ..atomic import DiskFullError, atomic_open, remove_stale
 from ..errors import BonescaffoldError
 
 #: bump when a stage's output format or meaning changes, so old disk caches are ignored
-CACHE_VERSION = 6
+CACHE_VERSION = 7
 #: a disk entry: this, the pickle, then :data:`CACHE_TRAILER`
 CACHE_MAGIC = b"bonescaffold-cache\x00"
 #: the end of a disk entry: the pickle's length in bytes (little-endian uint64) and its
