@@ -8,7 +8,6 @@ from __future__ import annotations
 import io
 import os
 import shutil
-import socket
 import time
 from pathlib import Path
 
@@ -29,12 +28,6 @@ ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader"]
 pytestmark = pytest.mark.skipif(
     CHROMIUM is None and not REQUIRED, reason="chromium is not installed (apt-get install chromium)"
 )
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait(cond, timeout: float, what: str) -> None:
@@ -59,7 +52,7 @@ def _drawn_share(img: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def studio_app(tmp_path_factory):
+def studio_app(tmp_path_factory, free_port):
     from bonescaffold.app.server import StudioApp
     from bonescaffold.app.studio import Studio
 
@@ -70,7 +63,7 @@ def studio_app(tmp_path_factory):
     work = tmp_path_factory.mktemp("studio")
     (work / "case.toml").write_text(recipe_to_toml(phantom_recipe(voxel=0.8, porous=False)))
     studio = Studio.open(work, "case.toml", draft_voxel=1.0)
-    app = StudioApp(studio, port=_free_port(), settle_s=0.3)
+    app = StudioApp(studio, port=free_port(), settle_s=0.3)
     yield app
     app.stop()
 

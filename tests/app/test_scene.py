@@ -6,7 +6,6 @@ is waiting."""
 from __future__ import annotations
 
 import dataclasses
-import socket
 import time
 
 import pytest
@@ -16,21 +15,15 @@ from bonescaffold.workflow.demo import phantom_recipe
 from bonescaffold.workflow.recipe import recipe_to_toml
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def app(tmp_path_factory):
+def app(tmp_path_factory, free_port):
     from bonescaffold.app.server import StudioApp
     from bonescaffold.app.studio import Studio
 
     work = tmp_path_factory.mktemp("studio")
     (work / "case.toml").write_text(recipe_to_toml(phantom_recipe(voxel=0.5)))
     studio = Studio.open(work, "case.toml", draft_voxel=1.0)
-    a = StudioApp(studio, port=_free_port(), settle_s=0.05, paint_s=0.0)
+    a = StudioApp(studio, port=free_port(), settle_s=0.05, paint_s=0.0)
     assert a.worker.idle(900)
     assert a.studio.last is not None, a.status.content
     assert a.studio.last.complete and set(a.studio.last.porous) == {"a", "b"}

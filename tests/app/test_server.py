@@ -4,7 +4,6 @@ shown, and that the engine keeps working after one."""
 
 from __future__ import annotations
 
-import socket
 from types import SimpleNamespace
 
 import numpy as np
@@ -16,21 +15,15 @@ from bonescaffold.workflow.recipe import recipe_to_toml
 CLIENT = SimpleNamespace(client_id=1)  # an event from a browser (the app's own have None)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def app(tmp_path_factory):
+def app(tmp_path_factory, free_port):
     from bonescaffold.app.server import StudioApp
     from bonescaffold.app.studio import Studio
 
     work = tmp_path_factory.mktemp("studio")
     (work / "case.toml").write_text(recipe_to_toml(phantom_recipe(voxel=1.0, porous=False)))
     studio = Studio.open(work, "case.toml", draft_voxel=1.0)
-    a = StudioApp(studio, port=_free_port(), settle_s=0.05)
+    a = StudioApp(studio, port=free_port(), settle_s=0.05)
     assert a.worker.idle(900)  # a new install compiles its kernels on the first design
     yield a
     a.stop()
