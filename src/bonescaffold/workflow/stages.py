@@ -320,12 +320,13 @@ def insertion_stage(p: dict, bone: LevelSet, bodies: Bodies, solids: Solids) -> 
     from ..evaluate.insertion import insertion_overlap
 
     out, seated = {}, bone
-    for name in bodies.order:
+    for k, name in enumerate(bodies.order):
         res = insertion_overlap(
             solids.solids[name], seated, bodies.directions[name], n_steps=p["n_steps"]
         )
         out[name] = res
-        seated = composite.union(seated, solids.solids[name])
+        if k + 1 < len(bodies.order):  # (a copy of the bone's grid: only for a body to come)
+            seated = composite.union(seated, solids.solids[name])
     return out
 
 
