@@ -109,7 +109,7 @@ class StudioApp:
         self.server.scene.set_up_direction("+z")
         # shadows cost a second render pass per frame and say nothing about the fit
         self.server.scene.configure_default_lights(cast_shadow=False)
-        # no image-based lighting: sampling the environment map is most of each frame's cost
+        # no image-based lighting: sampling the environment map is about half of each frame's cost
         # in a software renderer (WebGL without a GPU), and a sky/ground fill light shows the
         # bone's relief as well
         self.server.scene.configure_environment_map(hdri=None)
