@@ -105,3 +105,26 @@ def test_a_mesh_reduced_as_it_was_made_is_the_one_drawn(app):
     again = app._drawn("solid/x", _moved(bone))
     assert again.n_faces <= app.studio.display_triangles
     app._drawn_meshes.pop("solid/x")
+
+
+def test_the_approach_arrows_change_with_the_bodies(app):
+    import numpy as np
+
+    last = app.studio.last
+    before = app._nodes["approach"]
+    edited = dataclasses.replace(
+        last,
+        solids={"a": _moved(last.solids["a"]), "b": last.solids["b"]},
+        porous={},
+        directions={"a": [0.0, 0.0, 1.0], "b": last.directions["b"]},
+    )
+    try:
+        app._draw_solids(edited)
+        arrows = app._nodes["approach"]
+        assert arrows is not before
+        shaft = np.asarray(arrows.points)[0]  # body a's arrow: its tail, then its head
+        along = (shaft[1] - shaft[0]) / np.linalg.norm(shaft[1] - shaft[0])
+        np.testing.assert_allclose(along, [0.0, 0.0, 1.0], atol=1e-6)
+    finally:
+        app._draw_solids(last)
+        app._draw_porous(last)

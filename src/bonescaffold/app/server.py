@@ -1073,6 +1073,7 @@ class StudioApp:
                 node = self._nodes.pop(f"solid/{b}", None)
                 if node is not None:
                     node.remove()
+        self._draw_approach(prev)
         self.last_drawn = time.time()
         self.events.append((self.last_drawn, f"solids {'draft' if prev.draft else 'final'}"))
 
@@ -1226,25 +1227,31 @@ class StudioApp:
             self._nodes[f"flange/{i}"] = scene.add_line_segments(
                 f"/flange/{i}", seg, BODY_RGB[f.body], thickness=0.8
             )
-        mid = 0.5 * (p0 + p1)
-        prev = self.studio.last
+        self._draw_approach(self.studio.last)
+
+    def _draw_approach(self, prev: Preview | None) -> None:
+        """The approach arrows and the split plane of the design ``prev`` (drawn with its
+        bodies, so that they change together while the rest of the design computes)."""
         node = self._nodes.pop("approach", None)
         if node is not None:
             node.remove()
-        if prev is not None and prev.directions:
-            span = max(1.2 * r.roi.radius, 15.0)
-            arrows = np.array(
-                [
-                    [mid - span * np.asarray(d) * 1.6, mid - span * np.asarray(d) * 0.8]
-                    for d in prev.directions.values()
-                ],
-                np.float32,
-            )
-            colors = np.array([BODY_RGB[b] for b in prev.directions], np.uint8)
-            self._draw_split_plane(prev, span)
-            self._nodes["approach"] = scene.add_arrows(
-                "/approach", arrows, colors, shaft_radius=0.6, head_radius=1.6, head_length=3.0
-            )
+        if prev is None or not prev.directions:
+            return
+        roi = prev.recipe.roi
+        mid = 0.5 * (np.asarray(roi.p0) + np.asarray(roi.p1))
+        span = max(1.2 * roi.radius, 15.0)
+        arrows = np.array(
+            [
+                [mid - span * np.asarray(d) * 1.6, mid - span * np.asarray(d) * 0.8]
+                for d in prev.directions.values()
+            ],
+            np.float32,
+        )
+        colors = np.array([BODY_RGB[b] for b in prev.directions], np.uint8)
+        self._draw_split_plane(prev, span)
+        self._nodes["approach"] = self.server.scene.add_arrows(
+            "/approach", arrows, colors, shaft_radius=0.6, head_radius=1.6, head_length=3.0
+        )
 
     def _roi_handle(self, name: str, p: np.ndarray) -> None:
         """The drag handle of ROI end ``name`` at ``p``: made once and moved after, so that a
