@@ -283,7 +283,9 @@ def sweep(
     u0, v0 = int(np.floor(us.min())) - 1, int(np.floor(vs.min())) - 1
     nu, nv = int(np.ceil(us.max())) + 2 - u0, int(np.ceil(vs.max())) + 2 - v0
     s = ls.voxel * float(np.linalg.norm([a, b, 1.0]))
-    far = float(ls.band)
+    # the background as the grid stores it: float(band) may lie just above float32(band)
+    # (0.9 does), and then every background sample would count as near the solid
+    far = float(np.float32(ls.band))
     rect = _near_rects(src, far, u0, nu, v0, nv, a, b)
     _march(
         src, rect, out, int(off[0]), int(off[1]), int(off[2]), a, b, step,
