@@ -50,15 +50,15 @@ def _commits_ms(trace: Path) -> list[float]:
 
 
 def _lights(app, environment: bool) -> None:
+    from bonescaffold.app.server import FILL_LIGHT
+
     scene = app.server.scene
     if environment:
         scene.configure_environment_map()
         scene.add_light_hemisphere("/fill", visible=False)
     else:
         scene.configure_environment_map(hdri=None)
-        scene.add_light_hemisphere(
-            "/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100), intensity=1.5
-        )
+        scene.add_light_hemisphere("/fill", **FILL_LIGHT)
 
 
 def _resend(app, name: str) -> None:

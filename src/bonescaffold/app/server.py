@@ -34,6 +34,9 @@ from .worker import LatestWins
 #: one frame of software WebGL, which is what a browser on the engine's own cores draws with
 PAINT_S = 0.3
 
+#: the sky/ground light that stands in for the environment map's fill
+FILL_LIGHT = {"sky_color": (255, 255, 255), "ground_color": (120, 110, 100), "intensity": 1.5}
+
 BONE_RGB = (232, 222, 200)
 BODY_RGB = {"a": (66, 135, 245), "b": (245, 146, 56)}
 POROUS_RGB = {"a": (36, 96, 200), "b": (214, 110, 30)}
@@ -113,9 +116,7 @@ class StudioApp:
         # in a software renderer (WebGL without a GPU), and a sky/ground fill light shows the
         # bone's relief as well
         self.server.scene.configure_environment_map(hdri=None)
-        self.server.scene.add_light_hemisphere(
-            "/fill", sky_color=(255, 255, 255), ground_color=(120, 110, 100), intensity=1.5
-        )
+        self.server.scene.add_light_hemisphere("/fill", **FILL_LIGHT)
         self.worker = LatestWins(on_error=self._job_failed)
         self._lock = threading.RLock()  # the studio's recipe/history between GUI threads
         self._timer: threading.Timer | None = None
@@ -136,6 +137,7 @@ class StudioApp:
         self._reducer = ThreadPoolExecutor(1, thread_name_prefix="display")
         self._pending: dict[str, tuple] = {}
         self._porous_for: dict[str, Any] = {}  # body -> the solid its drawn porous body is of
+        self._approach_of: Preview | None = None  # the design the approach arrows show
         self._draw_lock = threading.RLock()  # the scene's nodes between GUI and engine threads
         self._handles: dict[str, Any] = {}  # the ROI end points' drag handles
         self._export_to: str | None = None  # an output folder asked for, written after a design
@@ -1038,9 +1040,7 @@ class StudioApp:
     # drawing -------------------------------------------------------------------------------
     def _draw_bone(self) -> None:
         with self._draw_lock:
-            m = self.studio.bone_view
-            if self.clip_on.value:
-                m = self._clipped(m)
+            m = self._clipped(self.studio.bone_view, self._clip_plane())
             self._nodes["bone"] = self.server.scene.add_mesh_simple(
                 "/bone",
                 m.vertices.astype(np.float32),
@@ -1110,11 +1110,7 @@ class StudioApp:
             if node.visible != visible:
                 node.visible = visible
             return
-        view = self._drawn(name, m)
-        if plane is not None:
-            from .section import clip_mesh
-
-            view = clip_mesh(view, np.asarray(plane[0]), np.asarray(plane[1]))
+        view = self._clipped(self._drawn(name, m), plane)
         self._nodes[name] = self.server.scene.add_mesh_simple(
             f"/{name}",
             view.vertices.astype(np.float32),
@@ -1168,8 +1164,9 @@ class StudioApp:
         normal[ax] = 1.0
         return tuple(float(x) for x in at * normal), tuple(float(x) for x in normal)
 
-    def _clipped(self, m):
-        plane = self._clip_plane()
+    @staticmethod
+    def _clipped(m, plane):
+        """``m`` cut by the cross-section ``plane`` (:meth:`_clip_plane`); ``m`` when None."""
         if plane is None:
             return m
         from .section import clip_mesh
@@ -1231,7 +1228,11 @@ class StudioApp:
 
     def _draw_approach(self, prev: Preview | None) -> None:
         """The approach arrows and the split plane of the design ``prev`` (drawn with its
-        bodies, so that they change together while the rest of the design computes)."""
+        bodies, so that they change together while the rest of the design computes); not
+        again for the design they already show."""
+        if prev is not None and prev is self._approach_of and "approach" in self._nodes:
+            return
+        self._approach_of = prev
         node = self._nodes.pop("approach", None)
         if node is not None:
             node.remove()
